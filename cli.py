@@ -1,0 +1,74 @@
+"""`worlddit`: the command-line face of the three stages. Composition only: every command builds its
+package's config dataclass and calls that package; no logic lives here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False)
+
+
+def _ints(csv: Optional[str]) -> Optional[List[int]]:
+    return None if csv in (None, "") else [int(x) for x in csv.split(",")]
+
+
+# ---- stage one -----------------------------------------------------------------------------------------
+@app.command()
+def cache(
+    raw_dir: Path = typer.Argument(..., help="Directory of one suite's *_demo.hdf5 files (one per task)."),
+    suite: str = typer.Option(..., help="Suite name recorded in the manifest, e.g. libero_90."),
+    out: Path = typer.Option(..., help="Cache directory to create or complete."),
+    image_encoder: str = typer.Option("vit_base_patch16_224.mae", help="timm model name (patch 16, 224)."),
+    image_weights: Optional[Path] = typer.Option(None, help="Local safetensors file; default: timm hub loading."),
+    text_encoder: str = typer.Option("openai/clip-vit-base-patch32", help="HF hub id or save_pretrained dir."),
+    random_weights: bool = typer.Option(False, help="Random encoder weights (tests, smoke runs); recorded."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    dtype: str = typer.Option("auto", help="auto | float32 | bfloat16 | float16 (encoder compute dtype)."),
+    batch_size: int = typer.Option(64, help="Frames per encoder forward, batched across episodes."),
+    episodes_per_shard: int = typer.Option(50),
+    max_episodes: Optional[int] = typer.Option(None, help="Cache only the first N episodes (smoke runs)."),
+    val_fraction: float = typer.Option(0.02, help="Fraction of episodes held out, chosen per episode."),
+    workers: int = typer.Option(1, help="Processes writing different shards in parallel."),
+    overwrite: bool = typer.Option(False, help="Replace an existing cache built with another configuration."),
+    drop_noops: bool = typer.Option(False, help="Drop no-op actions (|a[:6]| < 1e-4, gripper unchanged)."),
+) -> None:
+    """Stage one: raw LIBERO HDF5 -> frozen embeddings, RGB targets and window index as Zarr shards."""
+    from pipeline.build import CacheConfig, build_cache
+
+    build_cache(CacheConfig(
+        raw_dir=raw_dir, suite=suite, out=out, image_encoder=image_encoder, image_weights=image_weights,
+        text_encoder=text_encoder, random_weights=random_weights, device=device, dtype=dtype,
+        batch_size=batch_size, episodes_per_shard=episodes_per_shard, max_episodes=max_episodes,
+        val_fraction=val_fraction, workers=workers, overwrite=overwrite, drop_noops=drop_noops,
+    ))
+
+
+@app.command()
+def inspect(cache_dir: Path = typer.Argument(..., help="A cache directory written by `worlddit cache`.")) -> None:
+    """Summarize a cache and validate every shard (checksums included)."""
+    from cache_schemas.inspect import inspect_cache
+
+    raise typer.Exit(0 if inspect_cache(cache_dir) else 1)
+
+
+# ---- network (issue 3): `params` -------------------------------------------------------------------------
+# (model helper adds the `params` command here)
+
+
+# ---- stage two (issue 4): `train` ------------------------------------------------------------------------
+# (training adds the `train` command here)
+
+
+# ---- stage three (issue 5): `eval` -----------------------------------------------------------------------
+# (evaluation adds the `eval` command here)
+
+
+# ---- demo (issue 6): `demo-data`, `pretrain-encoder` -----------------------------------------------------
+# (demo recorder adds the `demo-data` command here)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,206 @@
+"""The raw LIBERO HDF5 layout (one file per task, as LIBERO's `create_dataset.py` writes it), read and written
+in one module so the recorder and the reader cannot disagree. DESIGN.md, "Raw LIBERO HDF5"."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+# obs/<key>: trailing shape (None = any size) and dtype kind ("u" uint8 images, "f" float).
+OBS_ARRAYS = {
+    "agentview_rgb": ((None, None, 3), "u"),
+    "eye_in_hand_rgb": ((None, None, 3), "u"),
+    "ee_states": ((6,), "f"),
+    "gripper_states": ((2,), "f"),
+    "joint_states": ((7,), "f"),
+}
+DEMO_ARRAYS = {"actions": ((7,), "f")}
+DEMO_KEY = re.compile(r"^demo_(\d+)$")
+
+
+class LiberoFormatError(ValueError):
+    """A raw file that does not follow the LIBERO layout; the message names the file, demo and key."""
+
+
+@dataclass
+class RawDemo:
+    """One demonstration in the raw layout (T steps; obs_t is the observation before action_t)."""
+
+    agentview_rgb: np.ndarray  # (T, H, W, 3) uint8, 'opengl' convention (upside down)
+    eye_in_hand_rgb: np.ndarray  # (T, H, W, 3) uint8
+    ee_states: np.ndarray  # (T, 6) eef position + axis-angle
+    ee_pos: np.ndarray  # (T, 3)
+    ee_ori: np.ndarray  # (T, 3)
+    gripper_states: np.ndarray  # (T, 2)
+    joint_states: np.ndarray  # (T, 7)
+    actions: np.ndarray  # (T, 7)
+    states: np.ndarray  # (T, Dm) flattened MuJoCo state
+    robot_states: np.ndarray  # (T, 9) gripper qpos, eef pos, eef quat
+    rewards: np.ndarray  # (T,) uint8
+    dones: np.ndarray  # (T,) uint8, 1 at the last step
+    init_state: np.ndarray  # (Dm,)
+    model_file: str  # MuJoCo XML of the scene
+
+
+_OBS_FIELDS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "ee_pos", "ee_ori", "gripper_states", "joint_states")
+
+
+def write_libero_file(path: Path, demos: list[RawDemo], *, env_name: str, problem_info: dict, bddl_file_name: str,
+                      bddl_file_content: str, env_args: dict, image_convention: str = "opengl") -> None:
+    """Write `demos` as one task file in LIBERO's layout (float arrays as float64, like the released data)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        data.attrs.update({
+            "env_name": env_name, "problem_info": json.dumps(problem_info),
+            "macros_image_convention": image_convention, "bddl_file_name": bddl_file_name,
+            "bddl_file_content": bddl_file_content, "env_args": json.dumps(env_args),
+            "num_demos": len(demos), "total": int(sum(len(d.actions) for d in demos)),
+        })
+        for i, demo in enumerate(demos):
+            g = data.create_group(f"demo_{i}")
+            obs = g.create_group("obs")
+            for name in _OBS_FIELDS:
+                obs.create_dataset(name, data=_as_stored(getattr(demo, name)))
+            for name in ("actions", "states", "robot_states"):
+                g.create_dataset(name, data=_as_stored(getattr(demo, name)))
+            g.create_dataset("rewards", data=np.asarray(demo.rewards, np.uint8))
+            g.create_dataset("dones", data=np.asarray(demo.dones, np.uint8))
+            g.attrs.update({"num_samples": len(demo.actions), "init_state": np.asarray(demo.init_state, np.float64),
+                            "model_file": demo.model_file})
+    tmp.replace(path)  # a crash never leaves a file that looks complete
+
+
+def _as_stored(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x)
+    return x if x.dtype == np.uint8 else x.astype(np.float64)
+
+
+@dataclass
+class DemoArrays:
+    """The arrays of one demo that stage one caches, validated."""
+
+    agentview_rgb: np.ndarray
+    eye_in_hand_rgb: np.ndarray
+    ee_states: np.ndarray
+    gripper_states: np.ndarray
+    joint_states: np.ndarray
+    actions: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def select(self, keep: np.ndarray) -> "DemoArrays":
+        return DemoArrays(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
+
+
+class LiberoFile:
+    """A raw task file: attributes, instruction, image convention and demos in numeric order."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        try:
+            with h5py.File(self.path, "r") as f:
+                if "data" not in f:
+                    raise self._error("", "data", "missing group")
+                data = f["data"]
+                self.attrs = {k: _decode(v) for k, v in data.attrs.items()}
+                keys = [k for k in data.keys() if DEMO_KEY.match(k)]
+        except OSError as e:  # unreadable, truncated or not HDF5 at all
+            raise LiberoFormatError(f"{self.path}: cannot be read as HDF5 ({e})") from e
+        self.demo_keys = sorted(keys, key=lambda k: int(DEMO_KEY.match(k).group(1)))  # demo_2 before demo_10
+        if not self.demo_keys:
+            raise self._error("", "data", "no demo_<i> groups")
+        self.instruction = self._instruction()
+        self.image_convention = self._require_attr("macros_image_convention")
+        if self.image_convention not in ("opengl", "opencv"):
+            raise self._error("", "macros_image_convention", f"unknown convention {self.image_convention!r}")
+
+    @property
+    def task_name(self) -> str:
+        return self.path.name.removesuffix(".hdf5").removesuffix("_demo")
+
+    def _error(self, demo: str, key: str, what: str) -> LiberoFormatError:
+        where = "/".join(p for p in ("data", demo, key) if p)
+        return LiberoFormatError(f"{self.path}: {where}: {what}")
+
+    def _require_attr(self, name: str):
+        if name not in self.attrs:
+            raise self._error("", f"attrs[{name!r}]", "missing attribute")
+        return self.attrs[name]
+
+    def _instruction(self) -> str:
+        raw = self._require_attr("problem_info")
+        try:
+            instruction = json.loads(raw)["language_instruction"]
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise self._error("", "attrs['problem_info']", f"no language_instruction in {raw!r}") from e
+        return " ".join(instruction) if isinstance(instruction, list) else str(instruction)
+
+    def actions(self, demo: str) -> np.ndarray:
+        """(T, 7) float32 actions only: cheap, for planning (no-op filtering, lengths, statistics)."""
+        with h5py.File(self.path, "r") as f:
+            return self._read(f, demo, "actions", DEMO_ARRAYS["actions"])
+
+    def load(self, demo: str, keys: tuple[str, ...] | None = None) -> DemoArrays:
+        """Read and validate one demo: every array present, of the right shape and dtype, finite, one length."""
+        wanted = set(keys or (*OBS_ARRAYS, *DEMO_ARRAYS))
+        try:
+            with h5py.File(self.path, "r") as f:
+                out = {}
+                for key, spec in {**OBS_ARRAYS, **DEMO_ARRAYS}.items():
+                    path = key if key in DEMO_ARRAYS else f"obs/{key}"
+                    out[key] = self._read(f, demo, path, spec) if key in wanted else None
+        except OSError as e:
+            raise self._error(demo, "", f"read failed, file truncated or corrupt ({e})") from e
+        lengths = {k: len(v) for k, v in out.items() if v is not None}
+        if len(set(lengths.values())) > 1:
+            raise self._error(demo, "", f"arrays of different lengths {lengths}")
+        return DemoArrays(**out)
+
+    def _read(self, f: h5py.File, demo: str, key: str, spec) -> np.ndarray:
+        trailing, kind = spec
+        group = f["data"].get(demo)
+        if group is None:
+            raise self._error(demo, "", "missing demo group")
+        if key not in group:
+            raise self._error(demo, key, "missing key")
+        ds = group[key]
+        if not isinstance(ds, h5py.Dataset):
+            raise self._error(demo, key, "expected a dataset")
+        if ds.ndim != 1 + len(trailing) or any(t is not None and t != s for t, s in zip(trailing, ds.shape[1:])):
+            want = ("T", *("*" if t is None else t for t in trailing))
+            raise self._error(demo, key, f"shape {ds.shape}, expected ({', '.join(map(str, want))})")
+        if ds.shape[0] == 0:
+            raise self._error(demo, key, "empty demo (0 steps)")
+        if kind == "u" and ds.dtype != np.uint8:
+            raise self._error(demo, key, f"dtype {ds.dtype}, expected uint8")
+        if kind == "f" and ds.dtype.kind != "f":
+            raise self._error(demo, key, f"dtype {ds.dtype}, expected a float dtype")
+        try:
+            x = ds[()]
+        except OSError as e:
+            raise self._error(demo, key, f"read failed, file truncated or corrupt ({e})") from e
+        if kind == "f":
+            if not np.isfinite(x).all():
+                raise self._error(demo, key, "contains NaN or inf")
+            x = x.astype(np.float32)
+        return x
+
+
+def _decode(v):
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def find_task_files(raw_dir: Path) -> list[Path]:
+    """One suite's `*_demo.hdf5` files, sorted by name (the task order of the cache)."""
+    files = sorted(Path(raw_dir).glob("*_demo.hdf5"))
+    if not files:
+        raise FileNotFoundError(f"{raw_dir}: no *_demo.hdf5 files (expected one raw LIBERO file per task)")
+    return files
