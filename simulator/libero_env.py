@@ -1,0 +1,81 @@
+"""The one LIBERO environment wrapper: construction, the protocol's reset, stepping and clean shutdown."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simulator.protocol import (
+    CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, MAX_POLICY_STEPS, SETTLE_ACTION, SETTLE_STEPS,
+)
+from simulator.tasks import TaskInfo, init_states, task_info
+
+
+class LiberoEnv:
+    """One LIBERO task. `reset(init_index)` puts the scene in the protocol's first state for that init state.
+
+    render=False builds no renderer and returns no camera frames (about 15 ms per step instead of about
+    0.2 s): for probing plans with privileged information. Close it explicitly (or use `with`): robosuite's
+    render context otherwise dies in a destructor after EGL is gone and prints a traceback at exit.
+    """
+
+    def __init__(self, suite: str, task_index: int, camera_size: int = CAMERA_SIZE, render: bool = True):
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        self.suite = suite
+        self.task: TaskInfo = task_info(suite, task_index)
+        self.init_states = init_states(suite, task_index)
+        self.render = render
+        # The keyword arguments the env is built with; the recorder stores them in the HDF5 `env_args`.
+        self.env_kwargs = dict(
+            bddl_file_name=str(self.task.bddl_file),
+            controller=CONTROLLER,
+            camera_names=list(CAMERAS.values()),
+            camera_heights=camera_size,
+            camera_widths=camera_size,
+            use_camera_obs=render,
+            has_offscreen_renderer=render,
+        )
+        self._env = ControlEnv(**self.env_kwargs)
+
+    @property
+    def max_steps(self) -> int:
+        """Policy steps allowed per episode in this suite (settle steps not counted)."""
+        return MAX_POLICY_STEPS[self.suite]
+
+    @property
+    def raw(self):
+        """The robosuite environment, for privileged information (object poses, the MuJoCo sim)."""
+        return self._env.env
+
+    def reset(self, init_index: int) -> dict:
+        """Seed, rebuild, load init state `init_index`, settle; returns the observation the policy sees first."""
+        if not 0 <= init_index < len(self.init_states):
+            raise IndexError(f"init_index {init_index} outside 0..{len(self.init_states) - 1}")
+        self._env.seed(ENV_SEED)
+        self._env.reset()
+        obs = self._env.set_init_state(self.init_states[init_index])
+        for _ in range(SETTLE_STEPS):
+            obs, _, _, _ = self._env.step(np.array(SETTLE_ACTION))
+        return obs
+
+    def step(self, action) -> tuple[dict, float, bool, dict]:
+        """One control step; `done` is True when the task's goal holds (LIBERO's success)."""
+        return self._env.step(np.asarray(action, dtype=np.float64))
+
+    def sim_state(self) -> np.ndarray:
+        """Flattened MuJoCo state (LIBERO's `states` row)."""
+        return self._env.get_sim_state()
+
+    def model_xml(self) -> str:
+        return self.raw.sim.model.get_xml()
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    def __enter__(self) -> "LiberoEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
