@@ -1,0 +1,76 @@
+"""The network's typed configuration and its two presets (`paper`, `tiny`)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+
+@dataclass
+class WorldDiTConfig:
+    # conditioning inputs (widths come from the cache's encoders, never hard-coded elsewhere)
+    token_dim: int = 768              # D: image token width of the frozen image encoder
+    num_patches: int = 196            # P: patch tokens per frame after the CLS token
+    text_dim: int = 512               # E: width of the text encoder's text_embeds
+    # DiT backbone
+    hidden: int = 1024
+    depth: int = 4
+    heads: int = 16
+    mlp_ratio: float = 4.0
+    num_registers: int = 4
+    # window
+    context_steps: int = 3            # C
+    horizon: int = 7                  # H: action chunk length
+    action_dim: int = 7
+    # world objective (RGB patches of both cameras at step i + H)
+    rgb_patches_per_camera: int = 64
+    rgb_patch_dim: int = 768
+    # Perceiver Resampler (shared by both cameras)
+    num_latents: int = 6              # K
+    resampler_depth: int = 3
+    resampler_heads: int = 8
+    resampler_head_dim: int = 64
+    # flow matching
+    num_flow_steps: int = 20
+    w_action: float = 0.1
+    w_rgb: float = 0.001
+    use_rgb: bool = True              # world objective on/off (ablations); off drops the RGB modules
+
+    def __post_init__(self) -> None:
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+
+    @property
+    def context_tokens(self) -> int:
+        """Registers, text, then per context step [state, 2 cameras x (CLS + K latents)]."""
+        return self.num_registers + 1 + self.context_steps * (1 + 2 * (1 + self.num_latents))
+
+    @property
+    def rgb_tokens(self) -> int:
+        return 2 * self.rgb_patches_per_camera
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> "WorldDiTConfig":
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> "WorldDiTConfig":
+        """Same token structure as the paper, narrow widths: for tests and CPU smoke runs."""
+        small = dict(hidden=64, depth=2, heads=4, num_latents=2, resampler_depth=1, resampler_heads=2,
+                     resampler_head_dim=16)
+        return cls(**{**small, **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "WorldDiTConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown WorldDiTConfig fields: {sorted(unknown)}")
+        return cls(**data)
+
+
+# name -> factory taking overrides, e.g. PRESETS["tiny"](token_dim=192)
+PRESETS = {"paper": WorldDiTConfig.paper, "tiny": WorldDiTConfig.tiny}

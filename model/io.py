@@ -1,0 +1,60 @@
+"""Policy checkpoints: `model.safetensors` (weights and normalization buffers) + `config.json` (config, stats).
+
+Nothing is unpickled on load. Each file is written to a temporary name and renamed into place, so a crash
+never leaves a half-written file under the real name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Optional, Union
+
+from safetensors.torch import load_file, save_file
+
+from .config import WorldDiTConfig
+from .policy import WorldDiTPolicy
+
+FORMAT, VERSION = "worlddit-policy", 1
+WEIGHTS, CONFIG = "model.safetensors", "config.json"
+
+
+def _atomic_write(path: Path, write: Callable[[str], None]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _write_json(data: dict[str, Any], tmp: str) -> None:
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2)
+
+
+def save_policy(policy: WorldDiTPolicy, directory: Union[str, Path], extra: Optional[dict[str, Any]] = None) -> None:
+    """Writes the checkpoint; `extra` (JSON-able, e.g. step, epoch, cache manifest info) goes into config.json."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    meta = {"format": FORMAT, "version": VERSION, "model": policy.config.to_dict(), "stats": policy.stats,
+            **(extra or {})}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    _atomic_write(directory / WEIGHTS, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
+    _atomic_write(directory / CONFIG, lambda tmp: _write_json(meta, tmp))
+
+
+def load_policy(directory: Union[str, Path], device: str = "cpu") -> tuple[WorldDiTPolicy, dict[str, Any]]:
+    """-> (policy in eval mode on `device`, the config.json contents)."""
+    directory = Path(directory)
+    meta = json.loads((directory / CONFIG).read_text())
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise ValueError(f"{directory / CONFIG}: format {meta.get('format')!r} version {meta.get('version')!r}; "
+                         f"this code reads {FORMAT!r} version {VERSION}")
+    policy = WorldDiTPolicy(WorldDiTConfig.from_dict(meta["model"]), meta["stats"])
+    policy.load_state_dict(load_file(str(directory / WEIGHTS), device="cpu"))
+    return policy.to(device).eval(), meta
