@@ -1,0 +1,92 @@
+"""The policy side of the closed loop, for a batch of environments running different episodes.
+
+Per slot (environment): every observed frame is preprocessed and encoded once (all slots' frames in one
+encoder call) into a rolling C-step history; every EXECUTED_ACTIONS steps the slots due for a new chunk are
+stacked into one policy call; each step's action is the temporal ensemble of the chunks covering it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Optional
+
+import numpy as np
+import torch
+
+from evaluation.ensemble import TemporalEnsembler, binarize_gripper
+from evaluation.workers import Observation
+from pipeline.preprocess import preprocess_frames
+from simulator.protocol import ENSEMBLE_K, EXECUTED_ACTIONS, FLOW_STEPS, IMAGE_CONVENTION
+
+VIEWS = ("primary", "wrist")
+_OBS_KEYS = ("primary_tokens", "wrist_tokens", "state_ee", "state_gripper")
+
+
+class _Episode:
+    def __init__(self, text_embeds: torch.Tensor, context_steps: int, ensemble_k: float):
+        self.text_embeds = text_embeds
+        self.history = {key: deque(maxlen=context_steps) for key in _OBS_KEYS}
+        self.ensembler = TemporalEnsembler(ensemble_k)
+        self.step = 0
+
+    def push(self, entry: dict[str, torch.Tensor]) -> None:
+        for key, value in entry.items():
+            history = self.history[key]
+            # At the first step there are no earlier frames: pad the history by repeating the first one.
+            for _ in range(history.maxlen if not history else 1):
+                history.append(value)
+
+
+class Agent:
+    """`start(slot, instruction)`, then per step `observe({slot: obs})` and `act([slot, ...])`."""
+
+    def __init__(self, policy, image_encoder, text_encoder, device: torch.device, ensemble_k: float = ENSEMBLE_K,
+                 seed: int = 0):
+        if policy.config.horizon < EXECUTED_ACTIONS:
+            raise ValueError(f"policy horizon {policy.config.horizon} < {EXECUTED_ACTIONS} executed actions")
+        self.policy, self.image_encoder, self.text_encoder = policy, image_encoder, text_encoder
+        self.device, self.ensemble_k = torch.device(device), ensemble_k
+        self.generator = torch.Generator(self.device).manual_seed(seed)
+        self._text: dict[str, torch.Tensor] = {}
+        self._episodes: dict[int, _Episode] = {}
+
+    def start(self, slot: int, instruction: str) -> None:
+        if instruction not in self._text:
+            self._text[instruction] = self.text_encoder.encode([instruction])[0].to(self.device)
+        self._episodes[slot] = _Episode(self._text[instruction], self.policy.config.context_steps, self.ensemble_k)
+
+    @torch.inference_mode()
+    def observe(self, observations: dict[int, Observation]) -> None:
+        """Encode the new frames of these slots (one batched encoder call) and push them into their histories."""
+        if not observations:
+            return
+        frames = np.stack([obs[view] for obs in observations.values() for view in VIEWS])
+        tokens = self.image_encoder.encode(preprocess_frames(frames, IMAGE_CONVENTION)).to(self.device)
+        tokens = tokens.view(len(observations), len(VIEWS), *tokens.shape[1:])
+        for (slot, obs), slot_tokens in zip(observations.items(), tokens):
+            self._episodes[slot].push({
+                "primary_tokens": slot_tokens[0], "wrist_tokens": slot_tokens[1],
+                "state_ee": torch.as_tensor(obs["ee"], dtype=torch.float32, device=self.device),
+                "state_gripper": torch.as_tensor(obs["gripper"], dtype=torch.float32, device=self.device),
+            })
+
+    @torch.inference_mode()
+    def act(self, slots: list[int]) -> dict[int, tuple[np.ndarray, Optional[np.ndarray]]]:
+        """{slot: (action (7,) to execute now, chunk (H, 7) predicted at this step or None)}; advances a step."""
+        due = [s for s in slots if self._episodes[s].step % EXECUTED_ACTIONS == 0]
+        chunks = dict(zip(due, self._predict(due))) if due else {}
+        actions = {}
+        for slot in slots:
+            episode = self._episodes[slot]
+            if slot in chunks:
+                episode.ensembler.add(episode.step, chunks[slot])
+            actions[slot] = (binarize_gripper(episode.ensembler.action(episode.step)), chunks.get(slot))
+            episode.step += 1
+        return actions
+
+    def _predict(self, slots: list[int]) -> np.ndarray:
+        episodes = [self._episodes[s] for s in slots]
+        obs = {key: torch.stack([torch.stack(list(e.history[key])) for e in episodes]) for key in _OBS_KEYS}
+        obs["text_embeds"] = torch.stack([e.text_embeds for e in episodes])
+        chunks = self.policy.predict_action_chunk(obs, num_steps=FLOW_STEPS, generator=self.generator)
+        return chunks.float().cpu().numpy()

@@ -1,0 +1,145 @@
+"""The episode plan, the append-only results log (`results.jsonl`), and the per-task summary."""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+
+@dataclass(frozen=True)
+class Episode:
+    suite: str
+    task: int
+    task_name: str
+    language: str
+    init_index: int
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.suite, self.task, self.init_index)
+
+    @property
+    def stem(self) -> str:
+        """File name stem of this episode's video / MCAP."""
+        return f"{self.suite}_task{self.task:02d}_init{self.init_index:02d}"
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    suite: str
+    task: int
+    task_name: str
+    init_index: int
+    success: bool
+    steps: int  # policy steps executed (settle steps not counted)
+    seconds: float  # wall clock, reset included
+    error: Optional[str] = None  # worker crash or simulator fault; such an episode counts as a failure
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.suite, self.task, self.init_index)
+
+    @classmethod
+    def of(cls, episode: Episode, success: bool, steps: int, seconds: float, error: Optional[str] = None):
+        return cls(episode.suite, episode.task, episode.task_name, episode.init_index, bool(success and error is None),
+                   int(steps), round(float(seconds), 3), error)
+
+
+def plan_episodes(suite: str, tasks, first_init: int, count: int) -> list[Episode]:
+    """(task, init state) pairs in task-major order; `tasks` are `simulator.tasks.TaskInfo`s."""
+    return [Episode(suite, t.index, t.name, t.language, i) for t in tasks for i in range(first_init, first_init + count)]
+
+
+def shard(episodes: list[Episode], rank: int, world_size: int) -> list[Episode]:
+    """This rank's share of the plan; split before resume filtering so the split never depends on timing."""
+    return episodes[rank::world_size]
+
+
+class ResultsLog:
+    """`results.jsonl`: one JSON line per finished episode, written by one `os.write` on an O_APPEND file
+    descriptor, so the line is on disk the moment the episode ends and several ranks can share the file."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if self.path.exists() and self.path.stat().st_size and not _ends_with_newline(self.path):
+            with open(self.path, "ab") as f:  # a previous run died mid-line: later lines start fresh
+                f.write(b"\n")
+
+    def read(self) -> list[EpisodeResult]:
+        """All results, the last line winning for a repeated episode; a line cut short by a crash is skipped."""
+        if not self.path.exists():
+            return []
+        results = {}
+        for n, line in enumerate(self.path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                result = EpisodeResult(**json.loads(line))
+            except (json.JSONDecodeError, TypeError) as e:
+                warnings.warn(f"{self.path}:{n}: unreadable line skipped ({e})")
+                continue
+            results[result.key] = result
+        return list(results.values())
+
+    def finished(self) -> set[tuple[str, int, int]]:
+        return {r.key for r in self.read()}
+
+    def append(self, result: EpisodeResult) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, (json.dumps(asdict(result)) + "\n").encode())
+        finally:
+            os.close(fd)
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
+def summarize(plan: list[Episode], results: list[EpisodeResult]) -> dict:
+    """Success per task and the suite mean (mean of the per-task rates) over the planned episodes."""
+    planned = {e.key: e for e in plan}
+    done = [r for r in results if r.key in planned]
+    per_task = {}
+    for e in plan:
+        per_task.setdefault(e.task, {"task": e.task, "task_name": e.task_name, "planned": 0, "episodes": 0,
+                                     "successes": 0, "errors": 0})["planned"] += 1
+    for r in done:
+        row = per_task[r.task]
+        row["episodes"] += 1
+        row["successes"] += r.success
+        row["errors"] += r.error is not None
+    for row in per_task.values():
+        row["success_rate"] = row["successes"] / row["episodes"] if row["episodes"] else None
+    rates = [row["success_rate"] for row in per_task.values() if row["success_rate"] is not None]
+    return {
+        "suite": plan[0].suite if plan else None,
+        "planned": len(plan),
+        "episodes": len(done),
+        "complete": len(done) == len(plan),
+        "successes": sum(r.success for r in done),
+        "errors": sum(r.error is not None for r in done),
+        "mean_success_rate": sum(rates) / len(rates) if rates else None,
+        "tasks": sorted(per_task.values(), key=lambda row: row["task"]),
+    }
+
+
+def format_table(summary: dict) -> str:
+    def pct(rate):
+        return "   -  " if rate is None else f"{100 * rate:5.1f}%"
+
+    lines = [f"{'task':>4}  {'success':>7}  {'done':>9}  {'errors':>6}  name", "-" * 72]
+    for row in summary["tasks"]:
+        lines.append(f"{row['task']:>4}  {pct(row['success_rate']):>7}  {row['episodes']:>4}/{row['planned']:<4}  "
+                     f"{row['errors']:>6}  {row['task_name']}")
+    lines += ["-" * 72, f"{summary['suite']}: mean success {pct(summary['mean_success_rate']).strip()} over "
+                        f"{len(summary['tasks'])} tasks, {summary['episodes']}/{summary['planned']} episodes, "
+                        f"{summary['errors']} errors"]
+    return "\n".join(lines)

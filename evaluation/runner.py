@@ -1,0 +1,229 @@
+"""Stage three: the closed-loop evaluation over a pool of simulator workers (DESIGN.md, "Evaluation protocol").
+
+`run_episodes` is the loop (environments and policy behind `EnvPool` and `Agent`); `evaluate` composes it
+from a config: the episode plan and its split across torchrun ranks, checkpoint and encoders, resume, outputs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import torch
+
+from evaluation.agent import Agent
+from evaluation.recording import open_recorders
+from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
+from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
+from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, MAX_POLICY_STEPS, SUITES
+
+# Settings that change what an episode's result means: a resumed run must use the same ones.
+_RESUME_KEYS = ("checkpoint", "suite", "max_steps", "ensemble_k")
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: Path
+    suite: str
+    out: Path
+    tasks: Optional[list[int]] = None  # default: every task of the suite
+    episodes_per_task: int = INIT_STATES_PER_TASK
+    first_init: int = 0
+    num_envs: int = 1
+    max_steps: Optional[int] = None  # default: the suite's protocol limit
+    device: str = "auto"
+    video: bool = False
+    mcap: bool = False
+    resume: bool = False
+    ensemble_k: float = ENSEMBLE_K
+    reply_timeout_s: float = field(default=600.0, repr=False)  # a worker silent this long is replaced
+
+
+@dataclass
+class _Running:
+    episode: Episode
+    started: float
+    recorders: list
+    steps: int = 0
+    acting: bool = False  # False while its reset is outstanding
+
+
+def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps: int,
+                 on_result: Callable[[EpisodeResult], None],
+                 recorders_for: Callable[[Episode], list] = lambda episode: []) -> None:
+    """Run every episode on the pool's environments. Each loop iteration steps all acting environments
+    once (one batched encoder call, one batched policy call for those due to replan) and picks up the
+    environments whose reset finished meanwhile, so a slow reset does not stall the others."""
+    queue, running = deque(episodes), {}
+
+    def launch(slot: int) -> None:
+        if queue:
+            episode = queue.popleft()
+            running[slot] = _Running(episode, time.perf_counter(), recorders_for(episode))
+            pool.send(slot, "reset", (episode.suite, episode.task, episode.init_index))
+
+    def finish(slot: int, obs, success: bool, error: Optional[str] = None) -> None:
+        run = running.pop(slot)
+        outcome = "error" if error else "success" if success else "failure"
+        for recorder in run.recorders:
+            recorder.finish(run.steps, obs, outcome)
+        on_result(EpisodeResult.of(run.episode, success, run.steps, time.perf_counter() - run.started, error))
+        launch(slot)
+
+    for slot in range(pool.size):
+        launch(slot)
+    while running:
+        acting = [slot for slot, run in running.items() if run.acting]
+        replies = pool.receive(must=acting, may=[slot for slot in running if slot not in acting])
+        fresh = {}
+        for slot, (status, payload) in sorted(replies.items()):
+            run = running[slot]
+            if status == "error":
+                finish(slot, None, False, error=payload)
+            elif not run.acting:  # reset done: the policy's first observation
+                run.acting = True
+                agent.start(slot, run.episode.language)
+                fresh[slot] = payload
+            else:
+                obs, done = payload
+                run.steps += 1
+                if done or run.steps >= max_steps:
+                    finish(slot, obs, done)
+                else:
+                    fresh[slot] = obs
+        agent.observe(fresh)
+        for slot, (action, chunk) in agent.act(list(fresh)).items():
+            for recorder in running[slot].recorders:
+                recorder.record(running[slot].steps, fresh[slot], action, chunk)
+            pool.send(slot, "step", action)
+
+
+def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Optional[dict]:
+    """Evaluate a checkpoint; returns the summary on rank 0 (None on other ranks)."""
+    from pipeline.encoders import load_encoders, resolve_device
+    from simulator import list_tasks
+
+    rank, world_size = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    if world_size > 1:
+        torch.distributed.init_process_group("gloo")
+    out = Path(config.out)
+    settings = _settings(config)
+    plan = plan_episodes(config.suite, _select_tasks(list_tasks(config.suite), config.tasks),
+                         config.first_init, config.episodes_per_task)
+    log = ResultsLog(out / "results.jsonl")
+    _check_out_dir(out, log, settings, config.resume)
+    _barrier(world_size)  # every rank has checked the directory before any rank writes to it
+    if rank == 0:
+        _write_json(out / "eval_config.json", settings)
+    finished = log.finished()
+    todo = [e for e in shard(plan, rank, world_size) if e.key not in finished]
+
+    device = resolve_device(config.device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    if todo:
+        from model.io import load_policy
+
+        policy, meta = load_policy(config.checkpoint, device)
+        image_encoder, text_encoder = load_encoders(meta["encoders"], device)
+        agent = Agent(policy, image_encoder, text_encoder, device, ensemble_k=config.ensemble_k)
+        with EnvPool(min(config.num_envs, len(todo)), env_factory, config.reply_timeout_s) as pool, \
+                _Progress(len(todo), rank, world_size) as progress:
+            def on_result(result: EpisodeResult) -> None:
+                log.append(result)
+                progress.update(result)
+
+            run_episodes(todo, agent, pool, settings["max_steps"], on_result,
+                         lambda e: open_recorders(out, e.stem, config.video, config.mcap,
+                                                  {"suite": e.suite, "task": str(e.task), "task_name": e.task_name,
+                                                   "instruction": e.language, "init_index": str(e.init_index)}))
+    _barrier(world_size)
+    if world_size > 1:
+        torch.distributed.destroy_process_group()
+    if rank != 0:
+        return None
+    summary = summarize(plan, log.read())
+    _write_json(out / "summary.json", summary)
+    print(format_table(summary))
+    return summary
+
+
+def _settings(config: EvalConfig) -> dict:
+    if config.suite not in SUITES:
+        raise ValueError(f"unknown suite {config.suite!r}; expected one of {', '.join(SUITES)}")
+    last = config.first_init + config.episodes_per_task
+    if config.first_init < 0 or config.episodes_per_task < 1 or last > INIT_STATES_PER_TASK:
+        raise ValueError(f"init states {config.first_init}..{last - 1} outside 0..{INIT_STATES_PER_TASK - 1}")
+    if config.num_envs < 1 or (config.max_steps is not None and config.max_steps < 1):
+        raise ValueError("--num-envs and --max-steps must be >= 1")
+    settings = {k: v for k, v in asdict(config).items() if k != "reply_timeout_s"}
+    settings["checkpoint"] = str(Path(config.checkpoint).resolve())
+    settings["out"] = str(config.out)
+    settings["max_steps"] = config.max_steps or MAX_POLICY_STEPS[config.suite]
+    return settings
+
+
+def _select_tasks(tasks: list, indices: Optional[list[int]]) -> list:
+    if indices is None:
+        return tasks
+    bad = [i for i in indices if not 0 <= i < len(tasks)]
+    if bad:
+        raise ValueError(f"--tasks {bad} outside 0..{len(tasks) - 1}")
+    return [tasks[i] for i in indices]
+
+
+def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> None:
+    previous = out / "eval_config.json"
+    if not resume:
+        if log.read():
+            raise FileExistsError(f"{log.path} already holds results: pass --resume to continue that run, "
+                                  f"or choose another --out")
+        return
+    if previous.exists():
+        old = json.loads(previous.read_text())
+        changed = {k: (old.get(k), settings[k]) for k in _RESUME_KEYS if old.get(k) != settings[k]}
+        if changed:
+            raise ValueError(f"--resume: {out} was evaluated with other settings {changed} (old, new); "
+                             f"its results would mix with these: choose another --out")
+
+
+def _barrier(world_size: int) -> None:
+    if world_size > 1:
+        torch.distributed.barrier()
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+class _Progress:
+    """tqdm bar: episodes done and the running success rate of this run."""
+
+    def __init__(self, total: int, rank: int, world_size: int):
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=total, unit="episode", desc=f"eval rank {rank}" if world_size > 1 else "eval",
+                         position=rank, dynamic_ncols=True)
+        self._done = self._successes = self._errors = 0
+
+    def update(self, result: EpisodeResult) -> None:
+        self._done += 1
+        self._successes += result.success
+        self._errors += result.error is not None
+        self._bar.set_postfix(success=f"{self._successes}/{self._done} ({100 * self._successes / self._done:.1f}%)",
+                              errors=self._errors, refresh=False)
+        self._bar.update()
+
+    def __enter__(self) -> "_Progress":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._bar.close()
