@@ -1,0 +1,119 @@
+"""The one cache reader: opens a version-1 cache, validates it, and serves frame slices to stage two or to a
+user's own ablation. Zarr groups are opened lazily per process, so a reader can be handed to DataLoader workers."""
+
+from __future__ import annotations
+
+import json
+import os
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from cache_schemas import v1
+from cache_schemas.validate import CacheError, check_manifest, check_shard, check_table
+
+
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+
+
+class Cache:
+    """A validated cache directory. `frames(episode, name, start, stop)` reads frames [start, stop) of an episode."""
+
+    def __init__(self, root: Path, deep: bool = False):
+        self.root = Path(root)
+        manifest_path = self.root / v1.MANIFEST
+        if not manifest_path.is_file():
+            unfinished = (self.root / v1.BUILD_CONFIG).is_file()
+            raise CacheError(f"{self.root}: no {v1.MANIFEST}; " + (
+                "the build did not finish: run the same `worlddit cache` command again to complete it" if unfinished
+                else "not a WorldDiT cache directory"))
+        self.manifest = json.loads(manifest_path.read_text())
+        check_manifest(self.manifest, manifest_path)
+        self.dims = v1.dims_from_manifest(self.manifest)
+        self.episodes = read_table(self.root / v1.EPISODES)
+        self.windows = read_table(self.root / v1.WINDOWS)
+        tasks = read_table(self.root / v1.TASKS)
+        for table, spec, name in ((self.episodes, v1.EPISODE_COLUMNS, v1.EPISODES),
+                                  (self.windows, v1.WINDOW_COLUMNS, v1.WINDOWS), (tasks, v1.TASK_COLUMNS, v1.TASKS)):
+            check_table(table, spec, f"{self.root / name}")
+        self.instructions = [str(s) for s in tasks["instruction"][np.argsort(tasks["task_index"])]]
+        self._groups: dict[int, object] = {}
+        self._pid = os.getpid()
+        problems = self.check_shards(deep=deep)
+        if problems:
+            raise CacheError(f"{self.root}: damaged or incomplete shards:\n  " + "\n  ".join(problems[:20]))
+
+    # ---- identity and statistics ------------------------------------------------------------------------
+    suite = property(lambda self: self.manifest["suite"])
+    stats = property(lambda self: self.manifest["stats"])
+    encoders = property(lambda self: self.manifest["encoders"])
+    token_dim = property(lambda self: self.dims["D"])
+    text_dim = property(lambda self: self.dims["E"])
+    num_episodes = property(lambda self: len(self.episodes["episode_index"]))
+
+    @cached_property
+    def text_embeds(self) -> np.ndarray:
+        import zarr
+
+        arr = zarr.open_group(self.root / v1.TEXT, mode="r")[v1.TEXT_ARRAY.name][...]
+        if arr.shape != (len(self.instructions), self.dims["E"]):
+            raise CacheError(f"{self.root / v1.TEXT}: text_embeds {arr.shape}, expected "
+                             f"({len(self.instructions)}, {self.dims['E']})")
+        return arr
+
+    # ---- shards -----------------------------------------------------------------------------------------
+    def shard_frames(self) -> dict[int, int]:
+        """shard -> number of frames, from the episodes table."""
+        out: dict[int, int] = {}
+        for shard, length in zip(self.episodes["shard"], self.episodes["length"]):
+            out[int(shard)] = out.get(int(shard), 0) + int(length)
+        return out
+
+    def shard_dir(self, shard: int) -> Path:
+        return self.root / v1.SHARDS / v1.shard_name(shard)
+
+    def check_shards(self, deep: bool = False, progress=None) -> list[str]:
+        problems = []
+        for shard, frames in (progress or (lambda x: x))(list(self.shard_frames().items())):
+            path = self.shard_dir(shard)
+            if not path.is_dir():
+                problems.append(f"{path.name}: missing")
+                continue
+            problems += check_shard(self.group(shard), path, frames, self.dims, deep=deep)
+        return problems
+
+    def group(self, shard: int):
+        import zarr
+
+        if os.getpid() != self._pid:  # forked into a DataLoader worker: open our own handles
+            self._groups, self._pid = {}, os.getpid()
+        if shard not in self._groups:
+            self._groups[shard] = zarr.open_group(self.shard_dir(shard), mode="r")
+        return self._groups[shard]
+
+    def episode(self, episode_index: int) -> tuple[int, int, int]:
+        """(shard, offset of its first frame in the shard, length)."""
+        row = self._row_of[episode_index]
+        e = self.episodes
+        return int(e["shard"][row]), int(e["offset"][row]), int(e["length"][row])
+
+    @cached_property
+    def _row_of(self) -> dict[int, int]:
+        return {int(ep): row for row, ep in enumerate(self.episodes["episode_index"])}
+
+    def frames(self, episode_index: int, name: str, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of one episode from array `name` (one read call)."""
+        shard, offset, length = self.episode(episode_index)
+        if not 0 <= start <= stop <= length:
+            raise IndexError(f"episode {episode_index}: frames [{start}, {stop}) outside [0, {length})")
+        return self.group(shard)[name][offset + start:offset + stop]
+
+
+def open_cache(root: Path, deep: bool = False) -> Cache:
+    """Open and validate a cache (deep=True also reads every chunk and checks its crc32c)."""
+    return Cache(root, deep=deep)

@@ -1,0 +1,68 @@
+"""Runs shard writes in this process or in `--workers` processes (each with its own encoder), with one
+progress bar (frames/s, ETA) for all of them."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from cache_schemas import v1
+from pipeline import encoders as enc
+from pipeline.libero_hdf5 import LiberoFile
+from pipeline.plan import EpisodePlan
+from pipeline.shard_writer import write_shard
+
+
+def _dims(image_identity: dict, record: dict) -> dict:
+    target = record["preprocessing"]["rgb_target"]
+    return {"T": image_identity["num_tokens"], "D": image_identity["token_dim"],
+            "R": len(target["patch_indices"]), "Q": target["patch_dim"]}
+
+
+def _write_all(cfg, out: Path, shards: dict[int, list[EpisodePlan]], encoder, record: dict, on_frames) -> None:
+    files = {p: LiberoFile(p) for p in {ep.source for eps in shards.values() for ep in eps}}
+    for shard, episodes in shards.items():
+        write_shard(out, shard, episodes, files, encoder, cfg.batch_size, _dims(encoder.identity, record), on_frames)
+
+
+def _worker(cfg, out: Path, shards: dict, record: dict, threads: int, queue) -> None:
+    torch.set_num_threads(threads)
+    device = enc.resolve_device(cfg.device)
+    encoder = enc.load_image_encoder(cfg.image_encoder, cfg.image_weights, cfg.random_weights, device,
+                                     enc.resolve_dtype(cfg.dtype, device))
+    if encoder.identity["checksum"] != record["encoders"]["image"]["checksum"]:
+        raise enc.EncoderMismatchError("a worker loaded other image-encoder weights than the build records")
+    _write_all(cfg, out, shards, encoder, record, queue.put)
+
+
+def run_shards(cfg, out: Path, shards: dict[int, list[EpisodePlan]], encoder, record: dict,
+               show_progress: bool = True) -> None:
+    total = sum(ep.length for eps in shards.values() for ep in eps)
+    bar = tqdm(total=total, unit="frame", desc="encoding", disable=not show_progress or total == 0, smoothing=0.1)
+    try:
+        workers = max(1, min(cfg.workers, len(shards)))
+        if workers == 1:
+            _write_all(cfg, out, shards, encoder, record, bar.update)
+            return
+        ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch/HDF5 state
+        queue = ctx.Queue()
+        threads = max(1, torch.get_num_threads() // workers)
+        ids = sorted(shards)
+        procs = [ctx.Process(target=_worker, args=(cfg, out, {s: shards[s] for s in ids[w::workers]}, record,
+                                                   threads, queue), daemon=True) for w in range(workers)]
+        for p in procs:
+            p.start()
+        while any(p.is_alive() for p in procs) or not queue.empty():
+            try:
+                bar.update(queue.get(timeout=0.5))
+            except Exception:  # queue.Empty: poll the processes again
+                pass
+        failed = [p.exitcode for p in procs if p.exitcode != 0]
+        if failed:
+            raise RuntimeError(f"{len(failed)} cache worker(s) failed (exit codes {failed}); see their errors "
+                               f"above. Complete shards are kept: fix the cause and run the same command again")
+    finally:
+        bar.close()
