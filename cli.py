@@ -55,7 +55,21 @@ def inspect(cache_dir: Path = typer.Argument(..., help="A cache directory writte
 
 
 # ---- network (issue 3): `params` -------------------------------------------------------------------------
-# (model helper adds the `params` command here)
+@app.command()
+def params(
+    preset: str = typer.Option("paper", help="Network preset: paper | tiny."),
+    as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON."),
+) -> None:
+    """Parameters per module, trainable and frozen, beside the paper's 135.107M trainable / 399.084M total."""
+    import json
+
+    from model.config import PRESETS
+    from model.params import format_report, param_report
+
+    if preset not in PRESETS:
+        raise typer.BadParameter(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}", param_hint="--preset")
+    report = param_report(PRESETS[preset]())
+    typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
 
 
 # ---- stage two (issue 4): `train` ------------------------------------------------------------------------

@@ -55,9 +55,10 @@ class WorldDiTConfig:
 
     @classmethod
     def tiny(cls, **overrides: Any) -> "WorldDiTConfig":
-        """Same token structure as the paper, narrow widths: for tests and CPU smoke runs."""
-        small = dict(hidden=64, depth=2, heads=4, num_latents=2, resampler_depth=1, resampler_heads=2,
-                     resampler_head_dim=16)
+        """Same token structure as the paper, narrow widths: for tests and CPU smoke runs. Encoder widths
+        default to those of the tiny random test encoders (64, 32); pass the cache's real values."""
+        small = dict(token_dim=64, text_dim=32, hidden=64, depth=2, heads=4, num_latents=2, resampler_depth=1,
+                     resampler_heads=2, resampler_head_dim=16)
         return cls(**{**small, **overrides})
 
     def to_dict(self) -> dict[str, Any]:
