@@ -130,7 +130,9 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         from model.io import load_policy
 
         policy, meta = load_policy(config.checkpoint, device)
-        image_encoder, text_encoder = load_encoders(meta["encoders"], device)
+        # The compute dtype the cache was encoded with, so live tokens match the training features.
+        image_encoder, text_encoder = load_encoders(meta["encoders"], device,
+                                                    meta["encoders"].get("compute_dtype", "auto"))
         agent = Agent(policy, image_encoder, text_encoder, device, ensemble_k=config.ensemble_k)
         with EnvPool(min(config.num_envs, len(todo)), env_factory, config.reply_timeout_s) as pool, \
                 _Progress(len(todo), rank, world_size) as progress:

@@ -1,0 +1,143 @@
+"""Stage three in the real LIBERO simulator (CPU, EGL via Mesa): a tiny random checkpoint runs short episodes
+through `worlddit eval`, writing every output; then the resume path and the crash path."""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from cli import app  # noqa: E402
+from evaluation.runner import EvalConfig, evaluate  # noqa: E402
+from evaluation.workers import SimulatorEnv  # noqa: E402
+
+pytestmark = pytest.mark.sim
+SUITE, MAX_STEPS = "libero_spatial", 6
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    from model.config import WorldDiTConfig
+    from model.io import save_policy
+    from model.policy import WorldDiTPolicy
+    from pipeline.encoders import load_image_encoder, load_text_encoder
+    from pipeline.tiny_encoders import TINY_VIT, save_tiny_encoders
+
+    root = tmp_path_factory.mktemp("tiny")
+    files = save_tiny_encoders(root / "encoders")
+    image, text = load_image_encoder(TINY_VIT, weights=files["image"]), load_text_encoder(str(files["text"]))
+    identity = {"image": image.identity, "text": text.identity, "compute_dtype": "float32"}
+
+    def stats(dim, std):
+        return {"mean": [0.0] * dim, "std": [std] * dim, "min": [-1.0] * dim, "max": [1.0] * dim}
+
+    torch.manual_seed(0)
+    config = WorldDiTConfig.tiny(token_dim=image.token_dim, text_dim=text.dim)
+    policy = WorldDiTPolicy(config, {"action": stats(7, 0.3), "state_ee": stats(6, 1.0),
+                                     "state_gripper": stats(2, 0.04)})
+    save_policy(policy, root / "ckpt", extra={"encoders": identity})
+    return root / "ckpt"
+
+
+def _lines(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_one_episode_end_to_end_writes_every_output(checkpoint, tmp_path):
+    from mcap.reader import make_reader
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["eval", str(checkpoint), "--suite", SUITE, "--out", str(out), "--tasks", "0",
+                                      "--episodes-per-task", "1", "--max-steps", str(MAX_STEPS), "--device", "cpu",
+                                      "--video", "--mcap"])
+    assert result.exit_code == 0, result.output
+    [line] = _lines(out / "results.jsonl")
+    assert line["suite"] == SUITE and line["task"] == 0 and line["init_index"] == 0 and line["error"] is None
+    assert line["task_name"].startswith("pick_up_the_black_bowl") and line["seconds"] > 0
+    assert line["steps"] == MAX_STEPS and line["success"] is False  # a random policy does not solve it
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["mean_success_rate"] == 0.0 and summary["tasks"][0]["episodes"] == 1
+    assert "mean success" in result.output
+
+    stem = f"{SUITE}_task00_init00"
+    video = _video_frames(out / "videos" / f"{stem}.mp4")
+    assert video.shape[1:] == (256, 512, 3) and len(video) > MAX_STEPS  # both cameras, 2x; outcome held
+
+    with open(out / "mcap" / f"{stem}.mcap", "rb") as f:
+        reader = make_reader(f)
+        schemas = {c.topic: reader.get_summary().schemas[c.schema_id].name
+                   for c in reader.get_summary().channels.values()}
+        messages = {}
+        for _, channel, message in reader.iter_messages():
+            messages.setdefault(channel.topic, []).append(json.loads(message.data))
+    assert schemas["/camera/primary"] == schemas["/camera/wrist"] == "foxglove.CompressedImage"
+    counts = {topic: len(m) for topic, m in messages.items()}
+    assert counts == {"/camera/primary": MAX_STEPS + 1, "/camera/wrist": MAX_STEPS + 1, "/state": MAX_STEPS + 1,
+                      "/action": MAX_STEPS, "/predicted_chunk": 2, "/outcome": 1}  # chunks at steps 0 and 3
+    import base64
+
+    import cv2
+
+    jpeg = np.frombuffer(base64.b64decode(messages["/camera/wrist"][0]["data"]), np.uint8)
+    assert cv2.imdecode(jpeg, cv2.IMREAD_COLOR).shape == (128, 128, 3)
+    assert np.array(messages["/predicted_chunk"][1]["actions"]).shape == (7, 7)
+    assert all(abs(m["action"][6]) == 1.0 for m in messages["/action"])  # gripper binarized
+    assert messages["/outcome"] == [{"step": MAX_STEPS, "outcome": "failure"}]
+    assert not list(out.rglob("*.partial.*"))
+
+
+def _video_frames(path) -> np.ndarray:
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    w, h = meta["size"]
+    return np.stack([np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in reader])
+
+
+def _config(checkpoint, out, **kw):
+    return EvalConfig(checkpoint=checkpoint, suite=SUITE, out=out, tasks=[0], max_steps=MAX_STEPS, device="cpu",
+                      **kw)
+
+
+def test_resume_skips_finished_episodes(checkpoint, tmp_path):
+    out = tmp_path / "run"
+    evaluate(_config(checkpoint, out, episodes_per_task=1, first_init=1))
+    first = (out / "results.jsonl").read_text()
+    with pytest.raises(FileExistsError, match="--resume"):
+        evaluate(_config(checkpoint, out, episodes_per_task=1, first_init=1))
+    summary = evaluate(_config(checkpoint, out, episodes_per_task=2, first_init=1, resume=True))
+    lines = _lines(out / "results.jsonl")
+    assert (out / "results.jsonl").read_text().startswith(first)  # the finished episode was not rerun
+    assert [line["init_index"] for line in lines] == [1, 2]
+    assert summary["complete"] and summary["episodes"] == 2
+
+
+class CrashingEnv(SimulatorEnv):
+    """The real environment, whose worker process dies in the middle of init state 0's episode."""
+
+    def reset(self, init_index):
+        self._init_index, self._steps = init_index, 0
+        return super().reset(init_index)
+
+    def step(self, action):
+        self._steps += 1
+        if self._init_index == 0 and self._steps == 3:
+            os._exit(1)  # as a segfault in the simulator would
+        return super().step(action)
+
+
+def test_a_crashed_worker_marks_its_episode_and_the_run_goes_on(checkpoint, tmp_path):
+    out = tmp_path / "run"
+    summary = evaluate(_config(checkpoint, out, episodes_per_task=2), env_factory=CrashingEnv)
+    crashed, survived = _lines(out / "results.jsonl")
+    assert crashed["init_index"] == 0 and crashed["success"] is False and "exit code 1" in crashed["error"]
+    assert crashed["steps"] == 2
+    assert survived["init_index"] == 1 and survived["error"] is None and survived["steps"] == MAX_STEPS
+    assert summary["errors"] == 1 and summary["episodes"] == 2
