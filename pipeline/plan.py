@@ -28,11 +28,12 @@ class EpisodePlan:
 
 
 def noop_keep_mask(actions: np.ndarray, threshold: float = NOOP_THRESHOLD) -> np.ndarray:
-    """Drop an action when |a[:6]| < threshold and its gripper equals the previous kept action's."""
+    """Drop an action when |a[:6]| < threshold and its gripper equals the previous kept action's.
+    The first action has no previous kept action, so it is always kept."""
     keep = np.ones(len(actions), bool)
     prev_gripper = None
     for t, a in enumerate(actions):
-        if np.linalg.norm(a[:6]) < threshold and (prev_gripper is None or a[6] == prev_gripper):
+        if prev_gripper is not None and np.linalg.norm(a[:6]) < threshold and a[6] == prev_gripper:
             keep[t] = False
         else:
             prev_gripper = a[6]
