@@ -54,6 +54,15 @@ def inspect(cache_dir: Path = typer.Argument(..., help="A cache directory writte
     raise typer.Exit(0 if inspect_cache(cache_dir) else 1)
 
 
+@app.command("tiny-encoders")
+def tiny_encoders(out: Path = typer.Argument(..., help="Directory for image.safetensors and text/.")) -> None:
+    """Write tiny random encoders (a 64-wide ViT, a 32-wide CLIP text tower) for smoke runs; no download."""
+    from pipeline.tiny_encoders import TINY_VIT, save_tiny_encoders
+
+    paths = save_tiny_encoders(out)
+    typer.echo(f"--image-encoder {TINY_VIT} --image-weights {paths['image']} --text-encoder {paths['text']}")
+
+
 # ---- network (issue 3): `params` -------------------------------------------------------------------------
 @app.command()
 def params(

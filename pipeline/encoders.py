@@ -149,7 +149,9 @@ def _check_vit(model: nn.Module, name: str) -> None:
 def load_text_encoder(name: str = TEXT_ENCODER_DEFAULT, random: bool = False,
                       device: str | torch.device = "cpu") -> TextEncoder:
     from transformers import AutoTokenizer, CLIPTextConfig, CLIPTextModelWithProjection
+    from transformers.utils import logging
 
+    logging.disable_progress_bar()  # one bar per 37-tensor load is noise in a cache log
     device = resolve_device(device) if isinstance(device, str) else device
     local = Path(name).is_dir()
     name = str(Path(name).resolve()) if local else name

@@ -36,6 +36,9 @@ def save_tiny_encoders(out_dir: Path, seed: int = 0) -> dict[str, Path]:
     from safetensors.torch import save_file
     from timm import create_model
     from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
+    from transformers.utils import logging
+
+    logging.disable_progress_bar()
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
