@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -49,21 +50,28 @@ def _lines(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def test_one_episode_end_to_end_writes_every_output(checkpoint, tmp_path):
-    from mcap.reader import make_reader
-
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def first_run(checkpoint, tmp_path_factory):
+    """`worlddit eval` of one short episode (task 0, init state 0) with every output on."""
+    out = tmp_path_factory.mktemp("eval") / "run"
     result = CliRunner().invoke(app, ["eval", str(checkpoint), "--suite", SUITE, "--out", str(out), "--tasks", "0",
                                       "--episodes-per-task", "1", "--max-steps", str(MAX_STEPS), "--device", "cpu",
                                       "--video", "--mcap"])
     assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def test_one_episode_end_to_end_writes_every_output(first_run):
+    from mcap.reader import make_reader
+
+    out, output = first_run
     [line] = _lines(out / "results.jsonl")
     assert line["suite"] == SUITE and line["task"] == 0 and line["init_index"] == 0 and line["error"] is None
     assert line["task_name"].startswith("pick_up_the_black_bowl") and line["seconds"] > 0
     assert line["steps"] == MAX_STEPS and line["success"] is False  # a random policy does not solve it
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and summary["mean_success_rate"] == 0.0 and summary["tasks"][0]["episodes"] == 1
-    assert "mean success" in result.output
+    assert "mean success" in output
 
     stem = f"{SUITE}_task00_init00"
     video = _video_frames(out / "videos" / f"{stem}.mp4")
@@ -101,26 +109,27 @@ def _video_frames(path) -> np.ndarray:
     return np.stack([np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in reader])
 
 
-def _config(checkpoint, out, **kw):
-    return EvalConfig(checkpoint=checkpoint, suite=SUITE, out=out, tasks=[0], max_steps=MAX_STEPS, device="cpu",
-                      **kw)
+def _config(checkpoint, out, max_steps=MAX_STEPS, **kw):
+    return EvalConfig(checkpoint=checkpoint, suite=SUITE, out=out, tasks=[0], max_steps=max_steps, device="cpu", **kw)
 
 
-def test_resume_skips_finished_episodes(checkpoint, tmp_path):
+def test_resume_skips_finished_episodes(first_run, checkpoint, tmp_path):
     out = tmp_path / "run"
-    evaluate(_config(checkpoint, out, episodes_per_task=1, first_init=1))
+    shutil.copytree(first_run[0], out)
     first = (out / "results.jsonl").read_text()
     with pytest.raises(FileExistsError, match="--resume"):
-        evaluate(_config(checkpoint, out, episodes_per_task=1, first_init=1))
-    summary = evaluate(_config(checkpoint, out, episodes_per_task=2, first_init=1, resume=True))
-    lines = _lines(out / "results.jsonl")
+        evaluate(_config(checkpoint, out, episodes_per_task=1))
+    with pytest.raises(ValueError, match="max_steps"):
+        evaluate(_config(checkpoint, out, max_steps=MAX_STEPS + 1, episodes_per_task=1, resume=True))
+    summary = evaluate(_config(checkpoint, out, episodes_per_task=2, resume=True))
     assert (out / "results.jsonl").read_text().startswith(first)  # the finished episode was not rerun
-    assert [line["init_index"] for line in lines] == [1, 2]
+    assert [line["init_index"] for line in _lines(out / "results.jsonl")] == [0, 1]
     assert summary["complete"] and summary["episodes"] == 2
 
 
-class CrashingEnv(SimulatorEnv):
-    """The real environment, whose worker process dies in the middle of init state 0's episode."""
+class FaultyEnv(SimulatorEnv):
+    """The real environment, with faults: init state 0's worker process dies mid-episode (as a segfault in the
+    simulator would), init state 1's simulation diverges (huge joint velocities)."""
 
     def reset(self, init_index):
         self._init_index, self._steps = init_index, 0
@@ -129,15 +138,18 @@ class CrashingEnv(SimulatorEnv):
     def step(self, action):
         self._steps += 1
         if self._init_index == 0 and self._steps == 3:
-            os._exit(1)  # as a segfault in the simulator would
+            os._exit(1)
+        if self._init_index == 1 and self._steps == 2:
+            self._env.raw.sim.data.qvel[:] = 1e12
         return super().step(action)
 
 
-def test_a_crashed_worker_marks_its_episode_and_the_run_goes_on(checkpoint, tmp_path):
+def test_faults_mark_their_episode_and_the_run_goes_on(checkpoint, tmp_path):
     out = tmp_path / "run"
-    summary = evaluate(_config(checkpoint, out, episodes_per_task=2), env_factory=CrashingEnv)
-    crashed, survived = _lines(out / "results.jsonl")
-    assert crashed["init_index"] == 0 and crashed["success"] is False and "exit code 1" in crashed["error"]
-    assert crashed["steps"] == 2
-    assert survived["init_index"] == 1 and survived["error"] is None and survived["steps"] == MAX_STEPS
-    assert summary["errors"] == 1 and summary["episodes"] == 2
+    summary = evaluate(_config(checkpoint, out, episodes_per_task=3), env_factory=FaultyEnv)
+    crashed, diverged, fine = _lines(out / "results.jsonl")
+    assert crashed["init_index"] == 0 and crashed["success"] is False and crashed["steps"] == 2
+    assert "worker process died (exit code 1)" in crashed["error"]
+    assert diverged["init_index"] == 1 and diverged["steps"] == 1 and "SimulationUnstable" in diverged["error"]
+    assert fine["init_index"] == 2 and fine["error"] is None and fine["steps"] == MAX_STEPS
+    assert summary["errors"] == 2 and summary["episodes"] == 3 and summary["mean_success_rate"] == 0.0
