@@ -5,7 +5,7 @@ The sequence is a list of groups in attention order, e.g. [context, actions, rgb
 tokens, and the context never sees the noisy tokens, which makes its keys/values cacheable across flow steps.
 Each group attends through its own maskless `scaled_dot_product_attention` call (fused kernels stay usable),
 and carries one conditioning vector per sample, so each block's adaLN modulation is computed once per
-(sample, group) and broadcast over the group's tokens.
+(sample, group), by the caller, and broadcast over the group's tokens.
 """
 
 from __future__ import annotations
@@ -75,10 +75,11 @@ class DiTBlock(nn.Module):
         self.mlp = Mlp(hidden, int(hidden * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 6 * hidden))
 
-    def forward(self, xs: list[torch.Tensor], cs: list[torch.Tensor],
+    def forward(self, xs: list[torch.Tensor], mods: list[torch.Tensor],
                 prefix: Optional[KV] = None) -> tuple[list[torch.Tensor], KV]:
-        """xs: groups (B, N_g, H); cs: one conditioning (B or 1, H) per group."""
-        mods = [self.adaLN_modulation(c).unsqueeze(1).chunk(6, dim=-1) for c in cs]  # 6 x (B, 1, H) per group
+        """xs: groups (B, N_g, H); mods: per group this block's `adaLN_modulation` output (B or 1, 6H), computed
+        by the caller once per (sample, group), broadcast here over the group's tokens."""
+        mods = [m.unsqueeze(1).chunk(6, dim=-1) for m in mods]  # 6 x (B or 1, 1, H) per group
         attn_out, kv = self.attn([modulate(self.norm1(x), m[0], m[1]) for x, m in zip(xs, mods)], prefix)
         out = []
         for x, a, (_, _, gate_msa, shift_mlp, scale_mlp, gate_mlp) in zip(xs, attn_out, mods):
@@ -96,6 +97,7 @@ class FinalLayer(nn.Module):
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 2 * hidden))
         self.linear = nn.Linear(hidden, out_dim)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        shift, scale = self.adaLN_modulation(c).unsqueeze(1).chunk(2, dim=-1)
+    def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        """mod: this layer's `adaLN_modulation` output (B or 1, 2H)."""
+        shift, scale = mod.unsqueeze(1).chunk(2, dim=-1)
         return self.linear(modulate(self.norm(x), shift, scale))

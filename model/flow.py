@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from .config import WorldDiTConfig
 from .worlddit import WorldDiT
 
-Velocity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x_tau, tau (B,)) -> v
+Velocity = Callable[[torch.Tensor, int], torch.Tensor]  # (x at tau = i / num_steps, step i) -> v
 
 
 def _draw(sample: Callable, shape: tuple[int, ...], like: torch.Tensor,
@@ -47,24 +47,32 @@ def flow_matching_loss(net: WorldDiT, obs: dict[str, torch.Tensor], actions: tor
             "loss_action": loss_action, "loss_rgb": loss_rgb}
 
 
+def euler_taus(num_steps: int, like: torch.Tensor) -> torch.Tensor:
+    """The flow times of the Euler steps, 0, dt, ..., 1 - dt: (num_steps,)."""
+    return torch.arange(num_steps, device=like.device, dtype=torch.float32) / num_steps
+
+
 def euler_sample(velocity: Velocity, x0: torch.Tensor, num_steps: int) -> torch.Tensor:
     """Integrates dx/dtau = v(x, tau) from tau = 0 to 1 in num_steps Euler steps: x += dt * v."""
     dt = 1.0 / num_steps
     x = x0
     for i in range(num_steps):
-        tau = torch.full((x.shape[0],), i * dt, device=x.device, dtype=x.dtype)
-        x = x + dt * velocity(x, tau)
+        x = x + dt * velocity(x, i)
     return x
 
 
 def sample_actions(net: WorldDiT, obs: dict[str, torch.Tensor], num_steps: int,
                    generator: Optional[torch.Generator] = None, use_cache: bool = True) -> torch.Tensor:
     """Normalized action chunk (B, H, 7) from x_0 ~ N(0, I); action path only (no RGB tokens or head).
-    use_cache: context K/V computed once and reused by every Euler step; False recomputes the whole
-    sequence each step (the reference the cache is tested against)."""
+    The encoders run once per control step. use_cache: the context K/V, and the time conditioning of the whole
+    schedule, are computed once and reused by every Euler step; False runs the DiT over the whole sequence
+    each step (the reference the cache is tested against)."""
     like = obs["state_ee"]
-    x0 = _draw(torch.randn, (like.shape[0], net.config.horizon, net.config.action_dim), like, generator)
+    batch = like.shape[0]
+    x0 = _draw(torch.randn, (batch, net.config.horizon, net.config.action_dim), like, generator)
+    taus = euler_taus(num_steps, like)
+    context = net.context_tokens(obs)
     if use_cache:
-        cache = net.context_cache(obs)
-        return euler_sample(lambda x, tau: net.action_velocity(cache, x, tau), x0, num_steps)
-    return euler_sample(lambda x, tau: net(obs, x, tau)[0], x0, num_steps)
+        cache, schedule = net.context_cache(context), net.action_conditioning(taus)
+        return euler_sample(lambda x, i: net.action_velocity(cache, x, schedule[i]), x0, num_steps)
+    return euler_sample(lambda x, i: net.denoise(context, x, taus[i].expand(batch))[0], x0, num_steps)

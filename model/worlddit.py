@@ -9,6 +9,7 @@ Token groups, in attention order (see dit.py; each attends to itself and the gro
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
@@ -20,6 +21,18 @@ from .resampler import PerceiverResampler
 from .state_encoder import StateEncoder
 
 CAMERAS = ("primary_tokens", "wrist_tokens")
+
+
+@dataclass
+class Conditioning:
+    """One token group's adaLN modulations: per block (N, 6H) and its head's (N, 2H) (None for the context).
+    N = B, or 1 when shared by the whole batch (the clean context; a sampler step)."""
+    blocks: list[torch.Tensor]
+    head: Optional[torch.Tensor] = None
+
+    def __getitem__(self, i: int) -> "Conditioning":
+        """Row i, kept as a batch of 1: the step i of a schedule conditioned all at once."""
+        return Conditioning([m[i:i + 1] for m in self.blocks], None if self.head is None else self.head[i:i + 1])
 
 
 class WorldDiT(nn.Module):
@@ -102,29 +115,47 @@ class WorldDiT(nn.Module):
     def forward(self, obs: dict[str, torch.Tensor], x_action: torch.Tensor, tau_action: torch.Tensor,
                 x_rgb: Optional[torch.Tensor] = None, tau_rgb: Optional[torch.Tensor] = None,
                 ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
-        """The whole sequence at once (training; the reference for the cached sampler).
-        tau_* (B,) in [0, 1]. Returns action velocity (B, H, 7) and RGB velocity (B, 128, 768) or None."""
-        xs = [self.context_tokens(obs), self.action_tokens(x_action)]
-        cs = [self.clean_embed, self.t_embedder(tau_action)]
+        """Training pass: encoders, then the whole sequence. tau_* (B,) in [0, 1].
+        Returns action velocity (B, H, 7) and RGB velocity (B, 128, 768), or None without x_rgb."""
+        return self.denoise(self.context_tokens(obs), x_action, tau_action, x_rgb, tau_rgb)
+
+    def conditioning(self, c: torch.Tensor, head: Optional[FinalLayer] = None) -> Conditioning:
+        """Conditioning vectors (N, H) -> every block's (and the head's) modulation, once per (sample, group)."""
+        return Conditioning([block.adaLN_modulation(c) for block in self.blocks],
+                            None if head is None else head.adaLN_modulation(c))
+
+    def action_conditioning(self, tau: torch.Tensor) -> Conditioning:
+        """Action flow times (N,) -> modulations; the sampler conditions its whole schedule at once."""
+        return self.conditioning(self.t_embedder(tau), self.action_head)
+
+    def denoise(self, context: torch.Tensor, x_action: torch.Tensor, tau_action: torch.Tensor,
+                x_rgb: Optional[torch.Tensor] = None, tau_rgb: Optional[torch.Tensor] = None,
+                ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """The DiT over the whole sequence [context (B, Nc, H), actions, rgb?]: the reference the cache is
+        tested against."""
+        xs = [context, self.action_tokens(x_action)]
+        conds = [self.conditioning(self.clean_embed), self.action_conditioning(tau_action)]
         if x_rgb is not None:
             xs.append(self.rgb_tokens(x_rgb))
-            cs.append(self.t_embedder(tau_rgb))
-        for block in self.blocks:
-            xs, _ = block(xs, cs)
-        v_rgb = self.rgb_head(xs[2], cs[2]) if x_rgb is not None else None
-        return self.action_head(xs[1], cs[1]), v_rgb
+            conds.append(self.conditioning(self.t_embedder(tau_rgb), self.rgb_head))
+        for i, block in enumerate(self.blocks):
+            xs, _ = block(xs, [cond.blocks[i] for cond in conds])
+        v_rgb = self.rgb_head(xs[2], conds[2].head) if x_rgb is not None else None
+        return self.action_head(xs[1], conds[1].head), v_rgb
 
-    def context_cache(self, obs: dict[str, torch.Tensor]) -> list[KV]:
-        """Runs the context group alone; its per-layer K/V do not depend on the flow state (once per control step)."""
-        xs, cs, cache = [self.context_tokens(obs)], [self.clean_embed], []
-        for block in self.blocks:
-            xs, kv = block(xs, cs)
+    def context_cache(self, context: torch.Tensor) -> list[KV]:
+        """Runs the context group (B, Nc, H) alone: its per-layer K/V do not depend on the flow state, so they
+        are computed once per control step."""
+        xs, cond, cache = [context], self.conditioning(self.clean_embed), []
+        for block, mod in zip(self.blocks, cond.blocks):
+            xs, kv = block(xs, [mod], prefix=None)
             cache.append(kv)
         return cache
 
-    def action_velocity(self, cache: list[KV], x_action: torch.Tensor, tau_action: torch.Tensor) -> torch.Tensor:
-        """Action tokens only, attending to the cached context K/V: (B, H, 7) velocity (once per Euler step)."""
-        xs, cs = [self.action_tokens(x_action)], [self.t_embedder(tau_action)]
-        for block, kv in zip(self.blocks, cache):
-            xs, _ = block(xs, cs, prefix=kv)
-        return self.action_head(xs[0], cs[0])
+    def action_velocity(self, cache: list[KV], x_action: torch.Tensor, cond: Conditioning) -> torch.Tensor:
+        """Action tokens (B, H, 7) only, attending to the cached context K/V; cond from `action_conditioning`.
+        Returns the (B, H, 7) velocity (once per Euler step)."""
+        xs = [self.action_tokens(x_action)]
+        for block, kv, mod in zip(self.blocks, cache, cond.blocks):
+            xs, _ = block(xs, [mod], prefix=kv)
+        return self.action_head(xs[0], cond.head)

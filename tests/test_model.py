@@ -9,7 +9,7 @@ import torch
 
 from model import WorldDiT, WorldDiTConfig, WorldDiTPolicy, load_policy, save_policy
 from model.config import PRESETS
-from model.flow import euler_sample, sample_actions
+from model.flow import euler_sample, euler_taus, sample_actions
 
 B = 3
 CFG = WorldDiTConfig.tiny(token_dim=32, text_dim=16)
@@ -75,7 +75,7 @@ def test_shapes():
     assert v_a.shape == (B, CFG.horizon, CFG.action_dim)
     assert v_r.shape == (B, CFG.rgb_tokens, CFG.rgb_patch_dim)
     assert net(obs, x_a, tau_a)[1] is None
-    cache = net.context_cache(obs)
+    cache = net.context_cache(net.context_tokens(obs))
     head_dim = CFG.hidden // CFG.heads
     assert len(cache) == CFG.depth
     assert all(k.shape == v.shape == (B, CFG.heads, CFG.context_tokens, head_dim) for k, v in cache)
@@ -113,7 +113,10 @@ def test_cached_sampler_matches_full_recompute():
     obs = make_obs()
     x_a, tau_a, _, _ = noisy()
     with torch.no_grad():
-        assert (net.action_velocity(net.context_cache(obs), x_a, tau_a) - net(obs, x_a, tau_a)[0]).abs().max() <= 1e-6
+        context = net.context_tokens(obs)
+        cached_v = net.action_velocity(net.context_cache(context), x_a, net.action_conditioning(tau_a))
+        step = cached_v - net.denoise(context, x_a, tau_a)[0]
+        assert step.abs().max() <= 1e-6
         cached = sample_actions(net, obs, 20, torch.Generator().manual_seed(5), use_cache=True)
         full = sample_actions(net, obs, 20, torch.Generator().manual_seed(5), use_cache=False)
     assert cached.abs().mean() > 1e-3
@@ -152,15 +155,16 @@ def test_tiny_model_overfits_one_fixed_batch():
 def test_euler_integrates_constant_velocity_exactly():
     x0 = torch.randn(4, 7, 7, generator=torch.Generator().manual_seed(0))
     v = torch.randn(4, 7, 7, generator=torch.Generator().manual_seed(1))
-    taus = []
+    steps = []
 
-    def velocity(x, tau):
-        taus.append(tau[0].item())
+    def velocity(x, i):
+        steps.append(i)
         return v
 
     x1 = euler_sample(velocity, x0, 20)
     assert torch.allclose(x1, x0 + v, atol=1e-6)
-    assert taus == pytest.approx([i / 20 for i in range(20)])
+    assert steps == list(range(20))
+    assert euler_taus(20, x0).tolist() == pytest.approx([i / 20 for i in range(20)])
 
 
 def test_seeded_sampling_is_deterministic():
