@@ -8,50 +8,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from pipeline.libero_hdf5 import RawDemo, write_libero_file
-
-
-def synthetic_demo(rng: np.random.Generator, length: int, size: int = 128) -> RawDemo:
-    """A demo with smooth random images and finite low-dimensional arrays of the LIBERO shapes."""
-    base = rng.integers(0, 256, (2, 8, 8, 3)).astype(np.float32)
-    drift = np.linspace(0, 1, length, dtype=np.float32)[:, None, None, None]
-    import cv2
-
-    def frames(b):
-        small = np.clip(b[None] + 60 * drift * rng.standard_normal((1, 8, 8, 3)), 0, 255).astype(np.uint8)
-        return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_LINEAR) for f in small])
-
-    ee = rng.standard_normal((length, 6))
-    return RawDemo(
-        agentview_rgb=frames(base[0]), eye_in_hand_rgb=frames(base[1]), ee_states=ee, ee_pos=ee[:, :3],
-        ee_ori=ee[:, 3:], gripper_states=rng.uniform(-0.04, 0.04, (length, 2)),
-        joint_states=rng.standard_normal((length, 7)),
-        actions=np.concatenate([rng.uniform(-1, 1, (length, 6)), np.sign(rng.uniform(-1, 1, (length, 1)))], 1),
-        states=rng.standard_normal((length, 20)), robot_states=rng.standard_normal((length, 9)),
-        rewards=np.eye(1, length, length - 1, dtype=np.uint8)[0], dones=np.eye(1, length, length - 1, dtype=np.uint8)[0],
-        init_state=rng.standard_normal(20), model_file="<mujoco/>")
-
-
-def write_task(path: Path, demos: list[RawDemo], instruction: str) -> Path:
-    write_libero_file(path, demos, env_name="Libero_Tabletop_Manipulation",
-                      problem_info={"problem_name": "libero_tabletop_manipulation", "domain_name": "robosuite",
-                                    "language_instruction": instruction},
-                      bddl_file_name=f"{path.stem}.bddl", bddl_file_content="(define (problem x))",
-                      env_args={"type": 1, "env_name": "Libero_Tabletop_Manipulation", "env_kwargs": {}})
-    return path
-
-
-def make_raw_suite(root: Path, lengths: list[list[int]], seed: int = 0) -> Path:
-    """One file per task; lengths[t] lists the demo lengths of task t."""
-    rng = np.random.default_rng(seed)
-    root.mkdir(parents=True, exist_ok=True)
-    for t, task_lengths in enumerate(lengths):
-        write_task(root / f"TASK_{t}_pick_thing_{t}_demo.hdf5", [synthetic_demo(rng, n) for n in task_lengths],
-                   f"pick up thing {t} and place it")
-    return root
+from pipeline.synthetic import make_raw_suite, synthetic_demo, write_task  # noqa: F401  (re-exported to tests)
 
 
 @pytest.fixture(scope="session")
@@ -63,7 +22,7 @@ def tiny_encoders(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="session")
 def raw_suite(tmp_path_factory) -> Path:
-    """Two tasks; demos of 12, 14, 10 and 13 steps (12 demos stored as demo_0..demo_11 in one task)."""
+    """Two tasks: 12 demos of 10-15 steps (demo_0 .. demo_11, so numeric order matters), and 2 demos."""
     return make_raw_suite(tmp_path_factory.mktemp("raw"), [[12, 14, 10, 11, 12, 13, 12, 10, 11, 15, 12, 10], [13, 12]])
 
 

@@ -17,7 +17,8 @@ from typer.testing import CliRunner
 from cache_schemas import CacheError, open_cache
 from cache_schemas import v1
 from cli import app
-from conftest import cache_args, make_raw_suite, synthetic_demo, write_task
+from conftest import cache_args
+from pipeline.synthetic import make_raw_suite, synthetic_demo, write_task
 from pipeline.encoders import load_image_encoder
 from pipeline.libero_hdf5 import LiberoFile
 from pipeline.plan import noop_keep_mask, split_of
