@@ -293,3 +293,13 @@ def test_random_weights_are_recorded_and_reproducible(raw_suite, tiny_encoders, 
     again = load_image_encoder("vit_micro_patch16_224", random=True)
     assert again.identity["checksum"] == m["encoders"]["image"]["checksum"]
     assert m["counts"]["episodes"] == 2
+
+
+def test_torchrun_ranks_write_disjoint_shards_identically(raw_suite, tiny_encoders, built, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "cli",
+           *cache_args(raw_suite, out, tiny_encoders)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).parents[1],
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert tree_bytes(out) == tree_bytes(built)
