@@ -82,7 +82,38 @@ def params(
 
 
 # ---- stage two (issue 4): `train` ------------------------------------------------------------------------
-# (training adds the `train` command here)
+@app.command()
+def train(
+    cache: List[Path] = typer.Option(..., help="Cache directory (repeatable: caches of the same encoders pool)."),
+    out: Path = typer.Option(..., help="Run directory: checkpoints/, metrics.jsonl, tensorboard/."),
+    preset: str = typer.Option("tiny", help="Training preset: tiny | paper | paper-finetune."),
+    init: Optional[Path] = typer.Option(None, help="Checkpoint to fine-tune from (weights only)."),
+    resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
+    epochs: Optional[float] = typer.Option(None, help="Epochs over the train split (default: the preset's)."),
+    max_steps: Optional[int] = typer.Option(None, help="Optimizer steps; overrides --epochs."),
+    batch_size: Optional[int] = typer.Option(None, help="Per-process micro-batch."),
+    grad_accum: Optional[int] = typer.Option(None, help="Micro-batches per optimizer step."),
+    lr: Optional[float] = typer.Option(None, help="Peak learning rate (after warmup, before cosine)."),
+    bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (default: on for CUDA)."),
+    ema_decay: Optional[float] = typer.Option(None, help="Keep an EMA of the weights (saved as CKPT/ema)."),
+    compile: bool = typer.Option(False, "--compile", help="torch.compile the network."),
+    shuffle: Optional[str] = typer.Option(None, help="window (global permutation) | episode (episode buffer)."),
+    workers: Optional[int] = typer.Option(None, help="DataLoader worker processes per rank."),
+    val_every: Optional[int] = typer.Option(None, help="Validation loss every N steps."),
+    save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps."),
+    keep: Optional[int] = typer.Option(None, help="Keep the last K checkpoints."),
+    log_every: Optional[int] = typer.Option(None, help="metrics.jsonl / TensorBoard every N steps."),
+    device: Optional[str] = typer.Option(None, help="auto | cpu | cuda (torchrun: cuda:LOCAL_RANK)."),
+    seed: Optional[int] = typer.Option(None),
+) -> None:
+    """Stage two: train the policy from caches alone (torchrun for several GPUs or nodes)."""
+    from training import TrainConfig, train as run_training
+
+    run_training(TrainConfig.preset(
+        preset, caches=cache, out=out, init=init, resume=resume or None, epochs=epochs, max_steps=max_steps,
+        batch_size=batch_size, grad_accum=grad_accum, lr=lr, bf16=bf16, ema_decay=ema_decay,
+        compile=compile or None, shuffle=shuffle, workers=workers, val_every=val_every, save_every=save_every,
+        keep=keep, log_every=log_every, device=device, seed=seed))
 
 
 # ---- stage three (issue 5): `eval` -----------------------------------------------------------------------
@@ -113,7 +144,22 @@ def eval_(
 
 
 # ---- demo (issue 6): `demo-data`, `pretrain-encoder` -----------------------------------------------------
-# (demo recorder adds the `demo-data` command here)
+@app.command("demo-data")
+def demo_data(
+    suite: str = typer.Option(..., help="LIBERO suite, e.g. libero_spatial."),
+    out: Path = typer.Option(..., help="Directory for the raw `<TASK_NAME>_demo.hdf5` files (one per task)."),
+    tasks: str = typer.Option("0", help="Comma-separated task indices within the suite."),
+    episodes: int = typer.Option(50, help="Init states tried per task; only successful episodes are kept."),
+    first_init: int = typer.Option(0, help="First init state; episodes use consecutive init states."),
+    workers: int = typer.Option(1, help="Processes that split the episodes."),
+    noise: float = typer.Option(0.0, help="Std of Gaussian noise on the executed position action (clean labels)."),
+    seed: int = typer.Option(0, help="Seed of the noise."),
+) -> None:
+    """Record scripted-expert demonstrations in the simulator, in the raw LIBERO HDF5 layout."""
+    from demos.record import DemoDataConfig, record_demos
+
+    record_demos(DemoDataConfig(suite=suite, out=out, tasks=_ints(tasks), episodes=episodes, first_init=first_init,
+                                workers=workers, noise=noise, seed=seed))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,279 @@
+"""The training loop (`worlddit train`): one process, or one per GPU under torchrun (DDP, rank 0 writes).
+
+Only the trainable policy is built: the frozen encoders' work is already in the cache. Everything random is a
+pure function of (seed, step): the data order (training/order.py), the flow noise of each micro-batch, and the
+initial weights; a checkpoint therefore resumes exactly."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Optional
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from cache_schemas import SCHEMA_VERSION
+from model.config import PRESETS, WorldDiTConfig
+from model.policy import WorldDiTPolicy
+from training.checkpoint import (CheckpointError, latest_checkpoint, load_checked, load_train_state,
+                                 save_checkpoint)
+from training.config import RESUME_FIELDS, TrainConfig
+from training.data import Geometry, WindowIndex, encoder_key, open_caches, pooled_stats
+from training.loader import eval_batches, micro_batches
+from training.optim import build_ema, build_optimizer, build_scheduler
+from training.order import DataOrder, noise_seed
+
+LOSSES = ("loss", "loss_action", "loss_rgb")
+VAL_STREAM = 1  # noise stream of validation batches (training uses 0)
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @classmethod
+    def from_env(cls) -> "Dist":
+        return cls(int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)),
+                   int(os.environ.get("LOCAL_RANK", 0)))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def resolve_device(name: str, local_rank: int) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(name)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", local_rank)
+    return device
+
+
+class Objective(nn.Module):
+    """DDP synchronizes gradients of what runs through forward(): route the policy's loss through it."""
+
+    def __init__(self, policy: WorldDiTPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict, generator: torch.Generator) -> dict:
+        return self.policy.compute_loss(batch, generator)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig):
+        self.cfg, self.dist = cfg, Dist.from_env()
+        self.device = resolve_device(cfg.device, self.dist.local_rank)
+        if self.dist.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+            torch.set_float32_matmul_precision("high")
+        self.bf16 = cfg.bf16 if cfg.bf16 is not None else self.device.type == "cuda"
+
+        self.caches = open_caches(cfg.caches)
+        self.encoders = self.caches[0].encoders
+        self.index = WindowIndex(self.caches, Geometry(cfg.context_steps, cfg.horizon))
+        self.order = DataOrder(self.index, cfg.shuffle, cfg.batch_size, cfg.grad_accum, cfg.seed,
+                               self.dist.rank, self.dist.world, cfg.shuffle_episodes)
+        self.steps_per_epoch = self.order.steps_per_epoch
+        self.total_steps = cfg.max_steps or math.ceil(cfg.epochs * self.steps_per_epoch)
+        warmup = cfg.warmup_steps if cfg.warmup_steps is not None else round(cfg.warmup_epochs * self.steps_per_epoch)
+
+        resume_from = latest_checkpoint(cfg.out) if cfg.resume else None
+        if not cfg.resume and latest_checkpoint(cfg.out) is not None:
+            raise CheckpointError(f"{cfg.out} already holds checkpoints: pass --resume to continue that run, "
+                                  f"or choose another --out")
+        torch.manual_seed(cfg.seed)
+        self.policy = self._build_policy(resume_from or cfg.init).to(self.device)
+        self.ema = build_ema(self.policy, cfg.ema_decay) if cfg.ema_decay else None
+        self.optimizer = build_optimizer(self.policy, cfg, self.device)
+        self.scheduler = build_scheduler(self.optimizer, cfg, warmup, self.total_steps)
+        self.step = 0
+        if resume_from is not None:
+            self._restore(resume_from)
+        if cfg.compile:
+            self.policy.net.compile()
+        self.objective = Objective(self.policy)
+        if self.dist.world > 1:
+            self.objective = nn.parallel.DistributedDataParallel(
+                self.objective, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+
+    # ---- setup ------------------------------------------------------------------------------------------
+    def _build_policy(self, source: Optional[Path]) -> WorldDiTPolicy:
+        """A fresh policy, or one whose network weights come from `source` (--init or --resume). The
+        normalization statistics always come from the caches being trained on."""
+        cfg, stats = self.cfg, pooled_stats(self.caches)
+        loss = dict(context_steps=cfg.context_steps, horizon=cfg.horizon, w_action=cfg.w_action, w_rgb=cfg.w_rgb)
+        if source is None:
+            if cfg.model not in PRESETS:
+                raise ValueError(f"unknown network preset {cfg.model!r}; choose from {sorted(PRESETS)}")
+            net = PRESETS[cfg.model](token_dim=self.caches[0].token_dim, text_dim=self.caches[0].text_dim,
+                                     num_patches=self.encoders["image"]["num_tokens"] - 1, **loss)
+            return WorldDiTPolicy(net, stats)
+        loaded, meta = load_checked(source, self.encoders)
+        net: WorldDiTConfig = loaded.config
+        if (net.context_steps, net.horizon) != (cfg.context_steps, cfg.horizon):
+            raise CheckpointError(f"{source} has C={net.context_steps}, H={net.horizon}; this run asks for "
+                                  f"C={cfg.context_steps}, H={cfg.horizon}")
+        policy = WorldDiTPolicy(replace(net, **loss), stats)
+        policy.net.load_state_dict(loaded.net.state_dict())
+        return policy
+
+    def _restore(self, checkpoint: Path) -> None:
+        state = load_train_state(checkpoint)
+        saved = TrainConfig.from_dict(state["config"])
+        changed = [f for f in RESUME_FIELDS if getattr(saved, f) != getattr(self.cfg, f)]
+        if changed or state["world"] != self.dist.world:
+            raise CheckpointError(f"--resume from {checkpoint}: the run was made with other settings "
+                                  f"({', '.join(changed) or 'world size'} differ); resuming would not be exact")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.ema is not None:
+            loaded, _ = load_checked(checkpoint / "ema", self.encoders)
+            self.ema.module.load_state_dict(loaded.state_dict())
+            self.ema.n_averaged.fill_(state["ema_n_averaged"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if self.device.type == "cuda" and "cuda" in state["rng"]:
+            torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
+        self.step = state["step"]
+
+    # ---- checkpoints --------------------------------------------------------------------------------------
+    def _save(self) -> Path:
+        epoch, position = divmod(self.step, self.steps_per_epoch)
+        rng = {"torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        state = {"step": self.step, "epoch": epoch, "data_position": {"epoch": epoch, "step_in_epoch": position,
+                 "micro_batch": position * self.cfg.grad_accum, "mode": self.cfg.shuffle},
+                 "world": self.dist.world, "config": self.cfg.to_dict(), "rng": rng,
+                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()}
+        if self.ema is not None:
+            state["ema_n_averaged"] = int(self.ema.n_averaged)
+        meta = {"train": self.cfg.to_dict(), "step": self.step, "epoch": epoch, "encoders": self.encoders,
+                "cache": {"schema_version": SCHEMA_VERSION, "suites": [c.suite for c in self.caches],
+                          "paths": [str(c.root) for c in self.caches]}}
+        return save_checkpoint(self.cfg.out, self.step, self.policy, self.ema, state, meta, self.cfg.keep)
+
+    # ---- steps ------------------------------------------------------------------------------------------
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
+
+    def _to_device(self, batch: dict) -> dict:
+        return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+
+    def _generator(self, *key: int) -> torch.Generator:
+        return torch.Generator(self.device).manual_seed(noise_seed(*key))
+
+    def train_step(self, batches) -> torch.Tensor:
+        """One optimizer step over grad_accum micro-batches; returns [loss, loss_action, loss_rgb, grad_norm]."""
+        cfg, sums = self.cfg, torch.zeros(3, device=self.device)
+        self.policy.train()
+        for k in range(cfg.grad_accum):
+            batch = self._to_device(next(batches))
+            last = k == cfg.grad_accum - 1
+            sync = self.objective.no_sync() if self.dist.world > 1 and not last else contextlib.nullcontext()
+            with sync:
+                with self._autocast():
+                    losses = self.objective(batch, self._generator(cfg.seed, self.step, self.order.micro_batch_id(k)))
+                (losses["loss"] / cfg.grad_accum).backward()
+            sums += torch.stack([losses[n].detach().float() for n in LOSSES]) / cfg.grad_accum
+        grad_norm = nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None:
+            self.ema.update_parameters(self.policy)
+        self.step += 1
+        return torch.cat([sums, grad_norm.detach().float().reshape(1)])
+
+    @torch.no_grad()
+    def validate(self) -> Optional[dict]:
+        """Mean losses over the val split (fixed batches and noise); rank 0 only."""
+        policy = self.ema.module if self.ema is not None else self.policy
+        policy.eval()
+        sums, n = torch.zeros(3, device=self.device), 0
+        pin = self.device.type == "cuda"
+        for b, batch in enumerate(eval_batches(self.index, self.cfg.batch_size, self.cfg.val_batches,
+                                               self.cfg.workers, pin)):
+            with self._autocast():
+                losses = policy.compute_loss(self._to_device(batch), self._generator(self.cfg.seed, b, 0, VAL_STREAM))
+            sums += torch.stack([losses[k].float() for k in LOSSES])
+            n += 1
+        return {f"val_{k}": v for k, v in zip(LOSSES, (sums / n).tolist())} if n else None
+
+    # ---- the loop ---------------------------------------------------------------------------------------
+    def run(self) -> Path:
+        cfg, main = self.cfg, self.dist.main
+        global_batch = cfg.batch_size * cfg.grad_accum * self.dist.world
+        if main:
+            cfg.out.mkdir(parents=True, exist_ok=True)
+            (cfg.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer, metrics = SummaryWriter(cfg.out / "tensorboard"), open(cfg.out / "metrics.jsonl", "a")
+            params = sum(p.numel() for p in self.policy.parameters())
+            print(f"[train] {params / 1e6:.3f}M trainable parameters, {len(self.order.windows)} train windows, "
+                  f"{self.steps_per_epoch} steps/epoch x global batch {global_batch}, {self.total_steps} steps, "
+                  f"{self.device}{' bf16' if self.bf16 else ''}, world {self.dist.world}"
+                  + (f", resumed at step {self.step}" if self.step else ""), flush=True)
+        bar = tqdm(total=self.total_steps, initial=self.step, unit="step", disable=not main, dynamic_ncols=True)
+        pin = self.device.type == "cuda"
+        batches, since, t0, last = None, [], time.perf_counter(), None
+        while self.step < self.total_steps:
+            epoch, position = divmod(self.step, self.steps_per_epoch)
+            if batches is None or position == 0:
+                batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin)
+            since.append(self.train_step(batches))
+            bar.update(1)
+            done = self.step == self.total_steps
+            val = self.step % cfg.val_every == 0 or done
+            if self.step % cfg.log_every == 0 or val:
+                mean = torch.stack(since).mean(0)
+                if self.dist.world > 1:
+                    dist.all_reduce(mean)
+                    mean /= self.dist.world
+                elapsed = time.perf_counter() - t0
+                row = {"step": self.step, "epoch": epoch, **dict(zip(LOSSES, mean[:3].tolist())),
+                       "grad_norm": mean[3].item(), "lr": self.scheduler.get_last_lr()[0],
+                       "samples_per_s": len(since) * global_batch / elapsed}
+                if main and val:
+                    row |= self.validate() or {}
+                if main:
+                    metrics.write(json.dumps(row) + "\n")
+                    metrics.flush()
+                    for k, v in row.items():
+                        if k not in ("step", "epoch"):
+                            writer.add_scalar(k if k.startswith("val_") else f"train/{k}", v, self.step)
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", act=f"{row['loss_action']:.4f}",
+                                    rgb=f"{row['loss_rgb']:.4f}", lr=f"{row['lr']:.2e}",
+                                    sps=f"{row['samples_per_s']:.1f}")
+                since, t0 = [], time.perf_counter()
+            if main and (self.step % cfg.save_every == 0 or done):
+                last = self._save()
+                t0 = time.perf_counter()  # checkpoint time is not training throughput
+        bar.close()
+        if main:
+            writer.close()
+            metrics.close()
+            print(f"[train] done: {last or latest_checkpoint(cfg.out)}", flush=True)
+        if self.dist.world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+        return last or latest_checkpoint(cfg.out)
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Train (or resume) and return the last checkpoint directory."""
+    return Trainer(cfg).run()
