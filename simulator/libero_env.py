@@ -10,6 +10,26 @@ from simulator.protocol import (
 from simulator.tasks import TaskInfo, init_states, task_info
 
 
+def env_kwargs(task: TaskInfo, camera_size: int = CAMERA_SIZE, render: bool = True) -> dict:
+    """Keyword arguments of LIBERO's ControlEnv for `task`; the recorder stores them in the HDF5 `env_args`."""
+    return dict(
+        bddl_file_name=str(task.bddl_file),
+        controller=CONTROLLER,
+        camera_names=list(CAMERAS.values()),
+        camera_heights=camera_size,
+        camera_widths=camera_size,
+        use_camera_obs=render,
+        has_offscreen_renderer=render,
+    )
+
+
+def env_class_name(task: TaskInfo) -> str:
+    """LIBERO's environment class for the task's BDDL problem (the HDF5 `env_name`)."""
+    from libero.libero.envs import TASK_MAPPING
+
+    return TASK_MAPPING[task.problem_name].__name__
+
+
 class LiberoEnv:
     """One LIBERO task. `reset(init_index)` puts the scene in the protocol's first state for that init state.
 
@@ -25,16 +45,7 @@ class LiberoEnv:
         self.task: TaskInfo = task_info(suite, task_index)
         self.init_states = init_states(suite, task_index)
         self.render = render
-        # The keyword arguments the env is built with; the recorder stores them in the HDF5 `env_args`.
-        self.env_kwargs = dict(
-            bddl_file_name=str(self.task.bddl_file),
-            controller=CONTROLLER,
-            camera_names=list(CAMERAS.values()),
-            camera_heights=camera_size,
-            camera_widths=camera_size,
-            use_camera_obs=render,
-            has_offscreen_renderer=render,
-        )
+        self.env_kwargs = env_kwargs(self.task, camera_size, render)
         self._env = ControlEnv(**self.env_kwargs)
 
     @property

@@ -1,0 +1,1 @@
+"""Scripted-expert demonstrations recorded in the simulator, in the raw LIBERO HDF5 layout."""

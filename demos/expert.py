@@ -1,0 +1,87 @@
+"""A scripted pick-and-place expert that reads privileged object poses from the simulator.
+
+Proportional position control, orientation held, gripper pointing down (the Panda's fingers then close along
+world y, so a bowl is grasped at its rim, one finger inside, one outside). Phases: hover above the grasp point,
+descend, close, lift, carry the object over the target, lower it, release.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from simulator.protocol import GRIPPER_CLOSE, GRIPPER_OPEN
+
+GAIN = 10.0  # a[:3] = clip(GAIN * (target - eef), -1, 1); OSC_POSE maps 1 to 5 cm per step
+PHASES = ("hover", "descend", "close", "lift", "carry", "lower", "release")
+
+
+@dataclass(frozen=True)
+class GraspPlan:
+    """Where to grasp, relative to the object's origin; the rest of the motion follows from the poses."""
+
+    grasp_offset_y: float = 0.045  # rim offset along world y, m (the bowl's wall is ~4.7 cm from its centre)
+    grasp_height: float = 0.03  # grip site above the object's origin at the grasp, m
+    hover_height: float = 0.12  # above the grasp point before descending, and carry height above the target
+    place_height: float = 0.01  # object origin above the target's origin when released (a bowl rests at ~0.007)
+    close_steps: int = 15
+    tolerance: float = 0.01  # m; a reaching phase ends within this distance of its target
+    max_phase_steps: int = 60  # a reaching phase that has not converged by then moves on anyway
+
+
+class PickPlaceExpert:
+    """Closed-loop expert for "pick up <obj> and place it on <target>" (LIBERO's obj_of_interest pair)."""
+
+    def __init__(self, pick_object: str, place_target: str, plan: GraspPlan = GraspPlan()):
+        self.pick_object, self.place_target, self.plan = pick_object, place_target, plan
+        self.phase_index, self.phase_steps = 0, 0
+
+    @property
+    def phase(self) -> str:
+        return PHASES[self.phase_index]
+
+    def act(self, obs: dict) -> np.ndarray:
+        eef = obs["robot0_eef_pos"]
+        obj = obs[f"{self.pick_object}_pos"]
+        target = obs[f"{self.place_target}_pos"]
+        p = self.plan
+        grasp_point = obj + np.array([0.0, p.grasp_offset_y, p.grasp_height])
+        # Once grasped, move the eef so that the object (not the eef) ends up over the target.
+        object_to_target = target - obj
+        phase = self.phase
+        if phase == "hover":
+            goal, gripper = grasp_point + [0, 0, p.hover_height], GRIPPER_OPEN
+        elif phase == "descend":
+            goal, gripper = grasp_point, GRIPPER_OPEN
+        elif phase == "close":
+            goal, gripper = eef, GRIPPER_CLOSE
+        elif phase == "lift":
+            goal, gripper = np.array([eef[0], eef[1], target[2] + p.hover_height + p.grasp_height]), GRIPPER_CLOSE
+        elif phase == "carry":
+            goal = eef + [object_to_target[0], object_to_target[1], 0.0]
+            goal[2] = target[2] + p.hover_height + p.grasp_height
+            gripper = GRIPPER_CLOSE
+        elif phase == "lower":
+            goal, gripper = eef + object_to_target + [0, 0, p.place_height], GRIPPER_CLOSE
+        else:  # release
+            goal, gripper = eef, GRIPPER_OPEN
+        action = np.zeros(7)
+        action[:3] = np.clip(GAIN * (goal - eef), -1.0, 1.0)
+        action[6] = gripper
+        # Lowering ends on height alone: the plate's contact leaves a small horizontal error the arm can't close.
+        error = goal - eef
+        self._advance(abs(error[2]) if phase == "lower" else float(np.linalg.norm(error)))
+        return action
+
+    def _advance(self, distance: float) -> None:
+        self.phase_steps += 1
+        p = self.plan
+        if self.phase == "close":
+            done = self.phase_steps >= p.close_steps
+        elif self.phase == "release":
+            done = False  # the episode ends when the environment reports success
+        else:
+            done = distance < p.tolerance or self.phase_steps >= p.max_phase_steps
+        if done:
+            self.phase_index, self.phase_steps = self.phase_index + 1, 0

@@ -1,0 +1,202 @@
+"""`worlddit demo-data`: record scripted-expert demonstrations as raw LIBERO HDF5 files, one per task.
+
+Per init state, a fast non-rendered probe tries a few grasp offsets until the expert succeeds; the chosen
+plan is then run again with rendering and recorded. Both runs go through `simulator.LiberoEnv`, so the first
+recorded frame is exactly the one the evaluator sees for that init state. Only successful episodes are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from demos.expert import GraspPlan, PickPlaceExpert
+from pipeline.libero_hdf5 import RawDemo, write_libero_file
+from simulator import IMAGE_CONVENTION, LiberoEnv, TaskInfo, frames_from_obs, state_from_obs, task_info
+from simulator.libero_env import env_class_name, env_kwargs
+from simulator.protocol import CAMERA_SIZE, INIT_STATES_PER_TASK
+
+# Rim offsets the probe tries, in this order: the bowl's rim polygon and its yaw make the best one vary.
+GRASP_OFFSETS_Y = (0.045, 0.04, 0.05, 0.035, 0.055)
+
+
+@dataclass
+class DemoDataConfig:
+    suite: str
+    out: Path
+    tasks: list[int] = field(default_factory=lambda: [0])
+    episodes: int = 50  # per task: init states first_init .. first_init + episodes - 1 are tried
+    first_init: int = 0
+    workers: int = 1
+    noise: float = 0.0  # std of Gaussian noise added to the executed position action; labels stay clean
+    seed: int = 0  # noise seed
+
+
+@dataclass
+class Rollout:
+    success: bool
+    steps: int
+    demo: RawDemo | None  # only when recorded (rendered env)
+
+
+def pick_and_place_objects(env: LiberoEnv) -> tuple[str, str]:
+    """(object, target) of a task whose goal is a single On(object, target), as all of libero_spatial."""
+    goal = env.raw.parsed_problem["goal_state"]
+    if len(goal) != 1 or goal[0][0] != "on":
+        raise NotImplementedError(f"{env.task.name}: the scripted expert handles a single On(a, b) goal, "
+                                  f"not {goal}")
+    return goal[0][1], goal[0][2]
+
+
+def noise_seed(seed: int, task_index: int, init_index: int) -> list[int]:
+    """Per-episode noise stream: the probe and the recording see the same noise, whatever the worker split."""
+    return [seed, task_index, init_index]
+
+
+def rollout(env: LiberoEnv, init_index: int, plan: GraspPlan, *, noise: float = 0.0, seed=0,
+            max_steps: int | None = None) -> Rollout:
+    """Run the expert from init state `init_index`; with a rendering env, also record the episode."""
+    obs = env.reset(init_index)
+    expert = PickPlaceExpert(*pick_and_place_objects(env), plan)
+    rng = np.random.default_rng(seed)
+    steps: list[tuple[dict, np.ndarray, np.ndarray]] = []  # (obs_t, sim state_t, clean action_t)
+    rewards, done = [], False
+    while not done and len(rewards) < (max_steps or env.max_steps):
+        action = expert.act(obs)
+        executed = action.copy()
+        if noise > 0:
+            executed[:3] = np.clip(action[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)
+        if env.render:
+            steps.append((obs, env.sim_state(), action))
+        obs, reward, done, _ = env.step(executed)
+        rewards.append(reward)
+    demo = _raw_demo(env, steps, rewards) if env.render else None
+    return Rollout(success=bool(done), steps=len(rewards), demo=demo)
+
+
+def _raw_demo(env: LiberoEnv, steps, rewards) -> RawDemo:
+    """LIBERO's per-step record: observation before each action, the action, the MuJoCo state."""
+    frames = [frames_from_obs(obs) for obs, _, _ in steps]
+    states = [state_from_obs(obs) for obs, _, _ in steps]
+    ee = np.stack([s["ee"] for s in states])
+    sim_states = np.stack([s for _, s, _ in steps])
+    dones = np.zeros(len(steps), np.uint8)
+    dones[-1] = 1
+    return RawDemo(
+        agentview_rgb=np.stack([f["primary"] for f in frames]),
+        eye_in_hand_rgb=np.stack([f["wrist"] for f in frames]),
+        ee_states=ee, ee_pos=ee[:, :3], ee_ori=ee[:, 3:],
+        gripper_states=np.stack([s["gripper"] for s in states]),
+        joint_states=np.stack([s["joint"] for s in states]),
+        actions=np.stack([a for _, _, a in steps]),
+        states=sim_states,
+        # LIBERO's robot_states: gripper qpos (2), eef position (3), eef quaternion xyzw (4).
+        robot_states=np.stack([np.concatenate([o["robot0_gripper_qpos"], o["robot0_eef_pos"], o["robot0_eef_quat"]])
+                               for o, _, _ in steps]),
+        rewards=np.asarray(rewards, np.uint8), dones=dones,
+        init_state=sim_states[0], model_file=env.model_xml(),
+    )
+
+
+def write_task_file(out_dir: Path, task: TaskInfo, demos: list[RawDemo], camera_size: int = CAMERA_SIZE) -> Path:
+    """One task's demos as `<TASK_NAME>_demo.hdf5` with the attributes LIBERO's create_dataset.py writes."""
+    from libero.libero.envs.bddl_utils import get_problem_info
+
+    env_name = env_class_name(task)
+    # The instruction is the evaluator's (TaskInfo.language), so training and evaluation embed the same text.
+    problem_info = get_problem_info(str(task.bddl_file)) | {"language_instruction": task.language}
+    path = Path(out_dir) / f"{task.name}_demo.hdf5"
+    write_libero_file(
+        path, demos, env_name=env_name, problem_info=problem_info, bddl_file_name=str(task.bddl_file),
+        bddl_file_content=task.bddl_file.read_text(encoding="utf-8"),
+        env_args={"type": 1, "env_name": env_name, "problem_name": task.problem_name,
+                  "bddl_file": str(task.bddl_file), "env_kwargs": env_kwargs(task, camera_size)},
+        image_convention=IMAGE_CONVENTION,
+    )
+    return path
+
+
+@dataclass
+class EpisodeResult:
+    task_index: int
+    init_index: int
+    success: bool
+    grasp_offset_y: float | None  # the offset recorded, None when no offset worked
+    probe_tries: int
+    probe_seconds: float
+    record_seconds: float
+    steps: int
+
+
+def _record_init_states(suite: str, task_index: int, init_indices: list[int], noise: float, seed: int):
+    """Worker: probe and record a run of init states of one task; returns [(result, demo or None)]."""
+    episodes = []
+    with LiberoEnv(suite, task_index, render=False) as probe_env, LiberoEnv(suite, task_index) as record_env:
+        for init_index in init_indices:
+            episode_seed = noise_seed(seed, task_index, init_index)
+            t0 = time.perf_counter()
+            chosen, tries = None, 0
+            for offset in GRASP_OFFSETS_Y:
+                tries += 1
+                if rollout(probe_env, init_index, GraspPlan(grasp_offset_y=offset), noise=noise,
+                           seed=episode_seed).success:
+                    chosen = offset
+                    break
+            t1 = time.perf_counter()
+            recorded = None
+            if chosen is not None:
+                recorded = rollout(record_env, init_index, GraspPlan(grasp_offset_y=chosen), noise=noise,
+                                   seed=episode_seed)
+            t2 = time.perf_counter()
+            # Rendering does not change the physics, so the rerun repeats the probe; kept only if it succeeded.
+            success = recorded is not None and recorded.success
+            result = EpisodeResult(task_index, init_index, success, chosen, tries, t1 - t0, t2 - t1,
+                                   recorded.steps if recorded else 0)
+            episodes.append((result, recorded.demo if success else None))
+            print(f"[demo-data] task {task_index} init {init_index}: "
+                  f"{'recorded' if success else 'FAILED'} (offset {chosen}, {tries} probe tries, "
+                  f"{recorded.steps if recorded else 0} steps, {t1 - t0:.1f}s probe + {t2 - t1:.1f}s record)",
+                  flush=True)
+    return episodes
+
+
+def _split(items: list[int], parts: int) -> list[list[int]]:
+    return [chunk.tolist() for chunk in np.array_split(np.array(items, dtype=int), parts) if len(chunk)]
+
+
+def record_demos(cfg: DemoDataConfig) -> dict:
+    """Record every task of `cfg`; writes one HDF5 per task and `demo_data_summary.json`; returns the summary."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    init_indices = list(range(cfg.first_init, cfg.first_init + cfg.episodes))
+    if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
+        raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
+                         f"each task has 0..{INIT_STATES_PER_TASK - 1}")
+    jobs = [(cfg.suite, t, chunk, cfg.noise, cfg.seed) for t in cfg.tasks
+            for chunk in _split(init_indices, max(1, cfg.workers))]
+    if cfg.workers > 1:
+        # spawn, not fork: each worker opens its own MuJoCo/EGL context.
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            outputs = pool.starmap(_record_init_states, jobs)
+    else:
+        outputs = [_record_init_states(*job) for job in jobs]
+    episodes = [episode for output in outputs for episode in output]
+    summary = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "tasks": {}}
+    for task_index in cfg.tasks:
+        task = task_info(cfg.suite, task_index)
+        results = sorted((r for r, _ in episodes if r.task_index == task_index), key=lambda r: r.init_index)
+        demos = {r.init_index: d for r, d in episodes if r.task_index == task_index and d is not None}
+        entry = {"name": task.name, "recorded_init_indices": sorted(demos),
+                 "failed_init_indices": [r.init_index for r in results if not r.success],
+                 "episodes": [asdict(r) for r in results]}
+        if demos:  # demos in init-state order: demo_i is the i-th recorded init state
+            entry["file"] = str(write_task_file(out, task, [demos[i] for i in sorted(demos)]))
+        summary["tasks"][task.name] = entry
+        print(f"[demo-data] {task.name}: {len(demos)}/{len(results)} episodes recorded", flush=True)
+    (out / "demo_data_summary.json").write_text(json.dumps(summary, indent=1))
+    return summary

@@ -1,0 +1,97 @@
+"""The scripted-expert recorder: the expert succeeds, recorded files follow the raw LIBERO layout, and a
+recording starts from exactly the frame the evaluator sees."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from demos.expert import GraspPlan, PickPlaceExpert
+from demos.record import noise_seed, pick_and_place_objects, rollout, write_task_file
+from pipeline.libero_hdf5 import LiberoFile
+from simulator import LiberoEnv, frames_from_obs, state_from_obs
+
+pytestmark = pytest.mark.sim
+
+
+def test_expert_succeeds_without_rendering():
+    with LiberoEnv("libero_spatial", 0, render=False) as env:
+        result = rollout(env, 0, GraspPlan())
+    assert result.success and result.steps <= env.max_steps and result.demo is None
+
+
+def test_noise_is_executed_and_reproducible():
+    def final_state(noise, seed):
+        rollout(env, 1, GraspPlan(), noise=noise, seed=seed, max_steps=6)
+        return env.sim_state()
+
+    with LiberoEnv("libero_spatial", 0, render=False) as env:
+        noisy = final_state(0.3, noise_seed(0, 0, 1))
+        np.testing.assert_array_equal(final_state(0.3, noise_seed(0, 0, 1)), noisy)  # probe == recording
+        assert not np.allclose(final_state(0.0, noise_seed(0, 0, 1)), noisy)
+        assert not np.allclose(final_state(0.3, noise_seed(1, 0, 1)), noisy)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A short rendered recording (a few steps: the layout, not the task, is under test) written to disk."""
+    with LiberoEnv("libero_spatial", 0) as env:
+        demo = rollout(env, 3, GraspPlan(), noise=0.3, seed=noise_seed(0, 0, 3), max_steps=4).demo
+        path = write_task_file(tmp_path_factory.mktemp("raw"), env.task, [demo, demo])
+    return path, demo
+
+
+def test_recorded_file_has_the_raw_libero_layout(recorded):
+    path, demo = recorded
+    assert path.name == "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate_demo.hdf5"
+    T = 4
+    with h5py.File(path, "r") as f:
+        data = f["data"]
+        assert set(data.attrs) == {"env_name", "problem_info", "macros_image_convention", "bddl_file_name",
+                                   "bddl_file_content", "env_args", "num_demos", "total"}
+        assert data.attrs["macros_image_convention"] == "opengl" and data.attrs["num_demos"] == 2
+        assert data.attrs["total"] == 2 * T and data.attrs["env_name"] == "Libero_Tabletop_Manipulation"
+        info = json.loads(data.attrs["problem_info"])
+        assert info["language_instruction"] == ("pick up the black bowl between the plate and the ramekin and "
+                                                "place it on the plate")
+        assert info["problem_name"] == "libero_tabletop_manipulation"
+        assert "(:goal" in data.attrs["bddl_file_content"]
+        assert json.loads(data.attrs["env_args"])["env_kwargs"]["camera_heights"] == 128
+        g = data["demo_0"]
+        expected = {
+            "obs/agentview_rgb": ((T, 128, 128, 3), np.uint8), "obs/eye_in_hand_rgb": ((T, 128, 128, 3), np.uint8),
+            "obs/ee_states": ((T, 6), np.float64), "obs/ee_pos": ((T, 3), np.float64),
+            "obs/ee_ori": ((T, 3), np.float64), "obs/gripper_states": ((T, 2), np.float64),
+            "obs/joint_states": ((T, 7), np.float64), "actions": ((T, 7), np.float64),
+            "states": ((T, 92), np.float64), "robot_states": ((T, 9), np.float64),
+            "rewards": ((T,), np.uint8), "dones": ((T,), np.uint8),
+        }
+        for key, (shape, dtype) in expected.items():
+            assert (g[key].shape, g[key].dtype) == (shape, dtype), key
+        assert list(g["dones"][()]) == [0, 0, 0, 1]
+        assert g.attrs["num_samples"] == T and g.attrs["init_state"].shape == (92,)
+        np.testing.assert_array_equal(g.attrs["init_state"], g["states"][0])
+        assert g.attrs["model_file"].startswith("<mujoco")
+        np.testing.assert_array_equal(g["obs/ee_states"][()], np.hstack([g["obs/ee_pos"][()], g["obs/ee_ori"][()]]))
+        # robot_states = gripper qpos, eef pos, eef quat (LIBERO's order)
+        np.testing.assert_array_equal(g["robot_states"][:, :2], g["obs/gripper_states"][()])
+        np.testing.assert_array_equal(g["robot_states"][:, 2:5], g["obs/ee_pos"][()])
+    assert LiberoFile(path).demo_keys == ["demo_0", "demo_1"]  # stage one's reader accepts it
+
+
+def test_first_recorded_frame_is_the_evaluators_first_frame_and_labels_are_clean(recorded):
+    path, _ = recorded
+    with LiberoEnv("libero_spatial", 0) as evaluator_env:  # a fresh env, as an evaluator worker builds it
+        obs = evaluator_env.reset(3)
+        clean_first_action = PickPlaceExpert(*pick_and_place_objects(evaluator_env), GraspPlan()).act(obs)
+    with h5py.File(path, "r") as f:
+        g = f["data/demo_0"]
+        frames, state = frames_from_obs(obs), state_from_obs(obs)
+        np.testing.assert_array_equal(g["obs/agentview_rgb"][0], frames["primary"])
+        np.testing.assert_array_equal(g["obs/eye_in_hand_rgb"][0], frames["wrist"])
+        np.testing.assert_array_equal(g["obs/ee_states"][0], state["ee"])
+        np.testing.assert_array_equal(g["obs/gripper_states"][0], state["gripper"])
+        np.testing.assert_array_equal(g["actions"][0], clean_first_action)  # recorded with noise=0.3
