@@ -7,7 +7,6 @@ from typing import Callable, Optional
 import torch
 import torch.nn.functional as F
 
-from .config import WorldDiTConfig
 from .worlddit import WorldDiT
 
 Velocity = Callable[[torch.Tensor, int], torch.Tensor]  # (x at tau = i / num_steps, step i) -> v
@@ -21,7 +20,8 @@ def _draw(sample: Callable, shape: tuple[int, ...], like: torch.Tensor,
     return sample(shape, generator=generator, device=device).to(like)
 
 
-def noisy_pair(y: torch.Tensor, generator: Optional[torch.Generator] = None):
+def noisy_pair(y: torch.Tensor, generator: Optional[torch.Generator] = None,
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """y (B, ...) -> x_tau = (1 - tau) eps + tau y, tau (B,) ~ U[0, 1], target velocity y - eps."""
     eps = _draw(torch.randn, y.shape, y, generator)
     tau = _draw(torch.rand, y.shape[:1], y, generator)
@@ -30,10 +30,10 @@ def noisy_pair(y: torch.Tensor, generator: Optional[torch.Generator] = None):
 
 
 def flow_matching_loss(net: WorldDiT, obs: dict[str, torch.Tensor], actions: torch.Tensor,
-                       rgb_target: Optional[torch.Tensor], config: WorldDiTConfig,
-                       generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
+                       rgb_target: Optional[torch.Tensor], generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
     """Normalized actions (B, H, 7) and RGB targets (B, 128, 768), each with its own tau.
     Returns {"loss": w_action * L_action + w_rgb * L_rgb, "loss_action", "loss_rgb"} (L_rgb = 0 without RGB)."""
+    config = net.config
     x_a, tau_a, target_a = noisy_pair(actions, generator)
     if config.use_rgb:
         x_r, tau_r, target_r = noisy_pair(rgb_target, generator)

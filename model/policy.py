@@ -69,7 +69,12 @@ class WorldDiTPolicy(nn.Module):
         ref = obs["state_ee"]
         actions = self.normalizers["action"](batch["actions"]).to(ref)
         rgb = batch["rgb_target"].to(ref) if self.config.use_rgb else None
-        return flow_matching_loss(self.net, obs, actions, rgb, self.config, generator)
+        return flow_matching_loss(self.net, obs, actions, rgb, generator)
+
+    def forward(self, batch: dict[str, torch.Tensor],
+                generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
+        """= compute_loss, so that a DDP-wrapped policy, `ddp(batch)`, syncs its gradients."""
+        return self.compute_loss(batch, generator)
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, torch.Tensor], num_steps: Optional[int] = None,

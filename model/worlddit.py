@@ -74,20 +74,18 @@ class WorldDiT(nn.Module):
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         self.apply(basic)
-        for p in (self.registers, self.step_embed, self.slot_embed, self.camera_embed, self.clean_embed,
-                  self.action_pos, self.resampler.latents):
+        rgb = self.config.use_rgb
+        for p in [self.registers, self.step_embed, self.slot_embed, self.camera_embed, self.clean_embed,
+                  self.action_pos, self.resampler.latents] + ([self.rgb_pos] if rgb else []):
             nn.init.normal_(p, std=0.02)
-        if self.config.use_rgb:
-            nn.init.normal_(self.rgb_pos, std=0.02)
         for m in self.t_embedder.mlp[::2]:
             nn.init.normal_(m.weight, std=0.02)
-        for block in self.blocks:
-            nn.init.zeros_(block.adaLN_modulation[-1].weight)
-            nn.init.zeros_(block.adaLN_modulation[-1].bias)
-        for head in [self.action_head] + ([self.rgb_head] if self.config.use_rgb else []):
-            for m in (head.adaLN_modulation[-1], head.linear):
-                nn.init.zeros_(m.weight)
-                nn.init.zeros_(m.bias)
+        heads = [self.action_head] + ([self.rgb_head] if rgb else [])
+        zeroed = [block.adaLN_modulation[-1] for block in self.blocks]
+        zeroed += [layer for head in heads for layer in (head.adaLN_modulation[-1], head.linear)]
+        for m in zeroed:
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
 
     # ---- tokens ----------------------------------------------------------------------------------------
     def context_tokens(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -179,7 +179,7 @@ def test_seeded_sampling_is_deterministic():
     assert not torch.allclose(a, c)
     batch = make_batch()
     l1 = policy.compute_loss(batch, torch.Generator().manual_seed(7))["loss"]
-    l2 = policy.compute_loss(batch, torch.Generator().manual_seed(7))["loss"]
+    l2 = policy(batch, torch.Generator().manual_seed(7))["loss"]  # forward = compute_loss (for DDP)
     assert torch.equal(l1, l2)
 
 
