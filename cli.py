@@ -63,6 +63,27 @@ def tiny_encoders(out: Path = typer.Argument(..., help="Directory for image.safe
     typer.echo(f"--image-encoder {TINY_VIT} --image-weights {paths['image']} --text-encoder {paths['text']}")
 
 
+@app.command("pretrain-encoder")
+def pretrain_encoder(
+    raw_dir: Path = typer.Argument(..., help="Directory of *_demo.hdf5 files whose frames to learn from."),
+    out: Path = typer.Option(..., help="Encoder weights to write (safetensors, timm layout)."),
+    encoder: str = typer.Option("vit_micro_patch16_224", help="timm ViT name (patch 16, 224)."),
+    steps: int = typer.Option(3000),
+    batch_size: int = typer.Option(64),
+    lr: float = typer.Option(1e-3),
+    mask_ratio: float = typer.Option(0.75),
+    frame_stride: int = typer.Option(2, help="Use every n-th frame of every demo."),
+    device: str = typer.Option("auto"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Pretrain a small image encoder as a masked autoencoder on simulator frames (no download needed)."""
+    from pipeline.mae_pretrain import MAEConfig
+    from pipeline.mae_pretrain import pretrain_encoder as run
+
+    run(MAEConfig(raw_dir=raw_dir, out=out, encoder=encoder, steps=steps, batch_size=batch_size, lr=lr,
+                  mask_ratio=mask_ratio, frame_stride=frame_stride, device=device, seed=seed))
+
+
 # ---- network (issue 3): `params` -------------------------------------------------------------------------
 @app.command()
 def params(

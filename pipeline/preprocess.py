@@ -46,18 +46,23 @@ def preprocess_frames(frames: np.ndarray, convention: str) -> torch.Tensor:
     return torch.from_numpy(out).permute(0, 3, 1, 2)
 
 
-def rgb_targets(images: torch.Tensor) -> torch.Tensor:
-    """(N, 3, 224, 224) normalized images -> (N, 64, 768) per-patch-normalized target patches.
-
-    MAE-style patchify: each patch flattened in (row, col, channel) order; kept patches on the 8x8 grid;
-    each normalized by its own mean and unbiased variance (MAE's norm_pix_loss)."""
+def patchify(images: torch.Tensor) -> torch.Tensor:
+    """(N, 3, 224, 224) -> (N, 196, 768), MAE-style: raster order, each patch flattened (row, col, channel)."""
     n = images.shape[0]
     x = images.reshape(n, 3, GRID, PATCH_SIZE, GRID, PATCH_SIZE)  # (n, c, h, p, w, q)
-    x = torch.einsum("nchpwq->nhwpqc", x).reshape(n, GRID * GRID, TARGET_PATCH_DIM)
-    x = x[:, list(TARGET_PATCH_INDICES)]
+    return torch.einsum("nchpwq->nhwpqc", x).reshape(n, GRID * GRID, TARGET_PATCH_DIM)
+
+
+def normalize_patches(x: torch.Tensor) -> torch.Tensor:
+    """Each patch by its own mean and unbiased variance (MAE's norm_pix_loss)."""
     mean = x.mean(dim=-1, keepdim=True)
     var = x.var(dim=-1, keepdim=True, unbiased=True)
     return (x - mean) / torch.sqrt(var + TARGET_NORM_EPS)
+
+
+def rgb_targets(images: torch.Tensor) -> torch.Tensor:
+    """(N, 3, 224, 224) normalized images -> (N, 64, 768): the kept 8x8 grid of normalized patches."""
+    return normalize_patches(patchify(images)[:, list(TARGET_PATCH_INDICES)])
 
 
 def preprocessing_constants() -> dict:
