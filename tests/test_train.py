@@ -1,0 +1,252 @@
+"""Stage two (issue 4) on tiny caches made by stage one: windows and batches, data order, loss falls, exact
+resume, DDP equivalence (2 gloo processes), refusal of checkpoints and caches that do not fit. CPU only."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import cli
+from cache_schemas import CacheError, open_cache
+from pipeline.build import CacheConfig, build_cache
+from pipeline.synthetic import make_raw_suite
+from training import TrainConfig, train
+from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
+from training.data import EpisodeDataset, Geometry, WindowDataset, WindowIndex, buffered_sample, pooled_stats
+from training.loader import bytes_per_window, micro_batches
+from training.order import DataOrder
+
+LENGTHS = [[16, 18, 14, 20], [15, 17, 19]]
+
+
+def build(raw: Path, out: Path, enc: dict) -> Path:
+    build_cache(CacheConfig(raw_dir=raw, suite="libero_test", out=out, image_encoder="vit_micro_patch16_224",
+                            image_weights=enc["image"], text_encoder=str(enc["text"]), device="cpu",
+                            dtype="float32", batch_size=32, episodes_per_shard=3, val_fraction=0.2))
+    return out
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory, tiny_encoders) -> Path:
+    root = tmp_path_factory.mktemp("train_cache")
+    return build(make_raw_suite(root / "raw", LENGTHS), root / "cache", tiny_encoders)
+
+
+def edited_copy(cache: Path, out: Path, edit) -> Path:
+    """A cache sharing `cache`'s shards, with an edited manifest."""
+    out.mkdir()
+    for p in cache.iterdir():
+        (out / p.name).symlink_to(p) if p.name == "shards" else (
+            shutil.copytree(p, out / p.name) if p.is_dir() else shutil.copy(p, out / p.name))
+    manifest = json.loads((out / "manifest.json").read_text())
+    edit(manifest)
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return out
+
+
+def tiny(cache: Path, out: Path, **overrides) -> TrainConfig:
+    return TrainConfig.preset("tiny", caches=[cache], out=out, device="cpu", **overrides)
+
+
+def weights(checkpoint: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(checkpoint / "model.safetensors"))
+
+
+# ---- windows and batches ---------------------------------------------------------------------------------
+def test_windows_agree_with_table_and_follow_c_h(cache_dir):
+    cache = open_cache(cache_dir)
+    index = WindowIndex([cache], Geometry())
+    episodes = index.episodes["episode_index"][index.window_episode]
+    table = cache.windows
+    np.testing.assert_array_equal(episodes, table["episode_index"])
+    np.testing.assert_array_equal(index.window_start, table["start"])
+    np.testing.assert_array_equal(index.window_split, table["split"].astype(str))
+    other = WindowIndex([cache], Geometry(context_steps=2, horizon=4))
+    assert len(other.window_start) == sum(max(0, n - 5) for n in cache.episodes["length"])
+
+
+def test_sample_follows_the_batch_contract(cache_dir):
+    cache = open_cache(cache_dir)
+    index = WindowIndex([cache], Geometry())
+    w = 5
+    ep, u = int(index.window_episode[w]), int(index.window_start[w])
+    e, i = int(index.episodes["episode_index"][ep]), u + 2
+    s = WindowDataset(index)[w]
+    d = cache.token_dim
+    assert s["primary_tokens"].shape == s["wrist_tokens"].shape == (3, 197, d)
+    assert s["state_ee"].shape == (3, 6) and s["state_gripper"].shape == (3, 2)
+    assert s["actions"].shape == (7, 7) and s["rgb_target"].shape == (128, 768)
+    np.testing.assert_array_equal(s["primary_tokens"], cache.frames(e, "image_tokens/primary", u, u + 3))
+    np.testing.assert_array_equal(s["actions"], cache.frames(e, "action", i, i + 7))  # raw, a_i .. a_{i+6}
+    np.testing.assert_array_equal(s["rgb_target"][:64], cache.frames(e, "rgb_target/primary", i + 7, i + 8)[0])
+    np.testing.assert_array_equal(s["rgb_target"][64:], cache.frames(e, "rgb_target/wrist", i + 7, i + 8)[0])
+    task = cache.episodes["task_index"][cache.episodes["episode_index"] == e][0]
+    np.testing.assert_array_equal(s["text_embeds"], cache.text_embeds[task])
+    # the episode buffer cuts the very same window
+    b = buffered_sample(index, ep, u, EpisodeDataset(index)[ep])
+    assert all(torch.equal(s[k], b[k]) for k in s)
+
+
+def test_data_order_is_pure_disjoint_and_skips_ahead(cache_dir):
+    index = WindowIndex([open_cache(cache_dir)], Geometry())
+    one = DataOrder(index, "window", batch_size=2, grad_accum=2, seed=3)
+    ranks = [DataOrder(index, "window", batch_size=2, grad_accum=1, seed=3, rank=r, world=2) for r in (0, 1)]
+    np.testing.assert_array_equal(one.window_stream(1), one.window_stream(1))
+    assert not np.array_equal(one.window_stream(0), one.window_stream(1))
+    # the same global batches: rank r takes micro-batch r of each step, as accumulation step r does alone
+    split = np.stack([r.window_stream(1).reshape(-1, 2) for r in ranks], 1).reshape(-1)
+    np.testing.assert_array_equal(split, one.window_stream(1))
+    episodic = [DataOrder(index, "episode", 2, 1, seed=3, rank=r, world=2, shuffle_episodes=2) for r in (0, 1)]
+    eps = [np.concatenate([e for e, _ in o.episode_groups(0)]) for o in episodic]
+    assert not set(eps[0]) & set(eps[1])  # each rank reads its own episodes
+    for order in (one, episodic[0]):  # resuming at micro-batch k yields the tail of the epoch
+        full = [b["actions"] for b in micro_batches(order, 0, 0)]
+        tail = [b["actions"] for b in micro_batches(order, 0, 3)]
+        assert len(full) == order.steps_per_epoch * order.grad_accum
+        assert all(torch.equal(a, b) for a, b in zip(full[3:], tail, strict=True))
+    # DataLoader workers change nothing
+    assert all(torch.equal(a["actions"], b["actions"])
+               for a, b in zip(micro_batches(one, 0, 0), micro_batches(one, 0, 0, workers=2), strict=True))
+    assert bytes_per_window(index, "episode") < bytes_per_window(index, "window")
+
+
+def test_pooled_stats_are_count_weighted():
+    x = np.random.default_rng(0).standard_normal((30, 7)) * 3 + 1
+    def stats(a):
+        return {k: {"mean": a.mean(0).tolist(), "std": a.std(0).tolist(), "min": a.min(0).tolist(),
+                    "max": a.max(0).tolist(), "count": len(a)} for k in ("action", "state_ee", "state_gripper",
+                                                                          "state_joint")}
+    pooled = pooled_stats([SimpleNamespace(stats=stats(x[:8])), SimpleNamespace(stats=stats(x[8:]))])["action"]
+    ref = stats(x)["action"]
+    for k in ("mean", "std", "min", "max"):
+        np.testing.assert_allclose(pooled[k], ref[k], rtol=1e-12, atol=1e-12)
+    assert pooled["count"] == 30
+
+
+# ---- the loop -------------------------------------------------------------------------------------------
+def test_loss_falls_and_the_run_is_written(cache_dir, tmp_path):
+    from training import Trainer
+
+    run = tmp_path / "run"
+    trainer = Trainer(tiny(cache_dir, run, max_steps=50, batch_size=8, lr=3e-3, save_every=10, keep=2,
+                           val_every=25, val_batches=None))
+    before = trainer.validate()["val_loss"]  # fixed batches and noise: comparable across steps
+    trainer.run()
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 51))
+    assert {"step", "loss", "loss_action", "loss_rgb", "lr", "samples_per_s"} <= set(rows[0])
+    assert rows[-1]["val_loss"] < 0.85 * before, (before, rows[-1]["val_loss"])
+    assert np.mean([r["loss"] for r in rows[-10:]]) < np.mean([r["loss"] for r in rows[:10]])
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    # checkpoints: last K kept, `last` points at the newest, loadable without unpickling
+    assert [p.name for p in checkpoint_dirs(run)] == ["step_00000040", "step_00000050"]
+    ckpt = run / "checkpoints" / "last"
+    assert ckpt.resolve().name == "step_00000050"
+    meta = json.loads((ckpt / "config.json").read_text())
+    manifest = json.loads((cache_dir / "manifest.json").read_text())
+    assert meta["encoders"] == manifest["encoders"] and meta["cache"]["schema_version"] == 1
+    assert meta["stats"]["action"]["mean"] == manifest["stats"]["action"]["mean"]
+    state = load_train_state(ckpt)
+    assert state["step"] == 50 and state["optimizer"]["state"]
+
+
+def test_only_trainable_modules_are_built(cache_dir, tmp_path):
+    from training import Trainer
+
+    trainer = Trainer(tiny(cache_dir, tmp_path / "run"))
+    params = list(trainer.policy.parameters())
+    assert all(p.requires_grad for p in params)
+    in_optimizer = {id(p) for g in trainer.optimizer.param_groups for p in g["params"]}
+    assert in_optimizer == {id(p) for p in params}
+    names = {type(m).__name__ for m in trainer.policy.modules()}
+    assert not {n for n in names if "VisionTransformer" in n or "CLIP" in n}, names  # no frozen encoder
+
+
+def test_resume_is_exact(cache_dir, tmp_path):
+    """Stopped at step 7 (mid epoch 0, 11 steps per epoch) and resumed, a run reaches the same step-14 state."""
+    cfg = dict(max_steps=14, batch_size=2, grad_accum=2, save_every=7, keep=5, ema_decay=0.9, log_every=7,
+               val_every=100)
+    whole = train(tiny(cache_dir, tmp_path / "whole", **cfg))
+    part = tmp_path / "part"
+    (part / "checkpoints").mkdir(parents=True)
+    shutil.copytree(tmp_path / "whole" / "checkpoints" / "step_00000007", part / "checkpoints" / "step_00000007")
+    resumed = train(tiny(cache_dir, part, resume=True, **cfg))
+    a, b = weights(whole), weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert all(torch.equal(x, y) for x, y in zip(weights(whole / "ema").values(), weights(resumed / "ema").values()))
+    sa, sb = load_train_state(whole), load_train_state(resumed)
+    assert sa["scheduler"] == sb["scheduler"]
+    assert all(torch.equal(sa["optimizer"]["state"][i]["exp_avg_sq"], sb["optimizer"]["state"][i]["exp_avg_sq"])
+               for i in sa["optimizer"]["state"])
+    with pytest.raises(CheckpointError, match="other settings"):
+        train(tiny(cache_dir, part, resume=True, **{**cfg, "lr": 1e-2}))
+    with pytest.raises(CheckpointError, match="--resume"):
+        train(tiny(cache_dir, part, **cfg))
+
+
+def test_ddp_two_processes_match_one(cache_dir, tmp_path):
+    """Global batch 4 either way: 1 process x 2 accumulated micro-batches, or 2 gloo processes x 1."""
+    common = ["--cache", str(cache_dir), "--preset", "tiny", "--max-steps", "3", "--batch-size", "2",
+              "--device", "cpu", "--val-every", "100", "--workers", "0"]
+    one = train(tiny(cache_dir, tmp_path / "one", max_steps=3, batch_size=2, grad_accum=2, val_every=100))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                           "-m", "cli", "train", "--out", str(tmp_path / "two"), "--grad-accum", "1", *common],
+                          cwd=Path(cli.__file__).parent, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    two = tmp_path / "two" / "checkpoints" / "last"
+    a, b = weights(one), weights(two)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    # rank 0 alone wrote: one line per step
+    assert len((tmp_path / "two" / "metrics.jsonl").read_text().splitlines()) == 3
+
+
+# ---- what does not fit is refused ------------------------------------------------------------------------
+def test_init_fine_tunes_and_refuses_other_encoders_or_schema(cache_dir, tmp_path):
+    pretrained = train(tiny(cache_dir, tmp_path / "pre", max_steps=2, val_every=100))
+    # a fine-tune cache: other episodes (other statistics), the same encoders
+    other = build(make_raw_suite(tmp_path / "raw2", [[17, 15, 21]], seed=1), tmp_path / "cache2",
+                  {"image": open_cache(cache_dir).encoders["image"]["file"],
+                   "text": open_cache(cache_dir).encoders["text"]["name"]})
+    from training import Trainer
+
+    tuned = Trainer(tiny(other, tmp_path / "tune", init=pretrained))
+    start = weights(pretrained)
+    net = {k: v for k, v in tuned.policy.state_dict().items() if k.startswith("net.")}
+    assert all(torch.equal(start[k], v) for k, v in net.items())
+    assert tuned.policy.stats["action"]["mean"] == open_cache(other).stats["action"]["mean"]
+    assert tuned.step == 0 and not tuned.optimizer.state
+
+    bad = tmp_path / "bad"
+    shutil.copytree(pretrained, bad)
+    meta = json.loads((bad / "config.json").read_text())
+    meta["encoders"]["image"]["checksum"] = "sha256:0000"
+    (bad / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="other frozen encoders.*image.checksum"):
+        Trainer(tiny(cache_dir, tmp_path / "t1", init=bad))
+    meta["cache"]["schema_version"] = 2
+    (bad / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="schema version 2"):
+        Trainer(tiny(cache_dir, tmp_path / "t2", init=bad))
+
+
+def test_caches_of_another_schema_or_encoder_are_refused(cache_dir, tmp_path):
+    v2 = edited_copy(cache_dir, tmp_path / "v2", lambda m: m.update(schema_version=2))
+    with pytest.raises(CacheError, match="schema version 2"):
+        train(tiny(v2, tmp_path / "r1"))
+    def other_encoder(m):
+        m["encoders"]["text"]["checksum"] = "sha256:ffff"
+    other = edited_copy(cache_dir, tmp_path / "other", other_encoder)
+    with pytest.raises(CacheError, match="other frozen encoders"):
+        train(TrainConfig.preset("tiny", caches=[cache_dir, other], out=tmp_path / "r2", device="cpu"))
