@@ -63,7 +63,7 @@ def format_report(report: dict[str, Any]) -> str:
     paper = report["paper"]
     lines += ["-" * (width + 19),
               f"{'':<{width}}{'ours':>11}{'paper':>12}",
-              f"{'trainable':<{width}}{m(report['trainable'])}{m(paper['trainable'])} ",
+              f"{'trainable':<{width}}{m(report['trainable'])}{m(paper['trainable'])}",
               f"{'frozen':<{width}}{m(report['frozen'])}{m(paper['total'] - paper['trainable'])}",
               f"{'total':<{width}}{m(report['total'])}{m(paper['total'])}",
               "paper frozen = full CLIP ViT-B/32 (visual tower too) + MAE with decoder; we count only what "

@@ -107,6 +107,17 @@ def test_action_velocity_is_unchanged_by_rgb_tokens():
     assert (with_rgb - other_rgb).abs().max() <= 1e-6
 
 
+def test_inference_graph_has_no_rgb_path():
+    policy = WorldDiTPolicy(CFG, make_stats())
+    calls = []
+    for module in (policy.net.rgb_in, policy.net.rgb_head):
+        module.register_forward_hook(lambda m, inp, out: calls.append(m))
+    policy.predict_action_chunk(make_obs())
+    assert calls == []
+    policy.compute_loss(make_batch())
+    assert len(calls) == 2
+
+
 def test_cached_sampler_matches_full_recompute():
     """Invariant (b): the context K/V computed once per control step serve every Euler step."""
     net = randomized(WorldDiT(CFG))
