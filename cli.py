@@ -138,13 +138,16 @@ def train(
 
 
 # ---- stage three (issue 5): `eval` -----------------------------------------------------------------------
+from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK  # noqa: E402  (constants only: cheap)
+
+
 @app.command("eval")
 def eval_(
     checkpoint: Path = typer.Argument(..., help="Policy checkpoint directory (model.safetensors + config.json)."),
     suite: str = typer.Option(..., help="libero_spatial | libero_object | libero_goal | libero_10 | libero_90"),
     out: Path = typer.Option(..., help="Output directory: results.jsonl, summary.json, videos/, mcap/."),
     tasks: Optional[str] = typer.Option(None, help="Comma-separated task indices, e.g. 0,3; default: all."),
-    episodes_per_task: int = typer.Option(50, help="Episodes per task, one per init state."),
+    episodes_per_task: int = typer.Option(INIT_STATES_PER_TASK, help="Episodes per task, one per init state."),
     first_init: int = typer.Option(0, help="First init state index."),
     num_envs: int = typer.Option(1, help="Simulator worker processes (one batched policy call across them)."),
     max_steps: Optional[int] = typer.Option(None, help="Policy steps per episode; default: the suite's limit."),
@@ -152,7 +155,7 @@ def eval_(
     video: bool = typer.Option(False, help="Write an mp4 per episode (both cameras, step and outcome)."),
     mcap: bool = typer.Option(False, help="Write an MCAP per episode (cameras, actions, state, chunks)."),
     resume: bool = typer.Option(False, help="Continue the run in --out, skipping finished episodes."),
-    ensemble_k: float = typer.Option(0.01, help="Temporal ensembling weights exp(-k i), i = 0 the oldest."),
+    ensemble_k: float = typer.Option(ENSEMBLE_K, help="Temporal ensembling weights exp(-k i), i = 0 the oldest."),
 ) -> None:
     """Stage three: closed-loop LIBERO rollouts, success per task and suite mean (torchrun splits episodes)."""
     from evaluation.runner import EvalConfig, evaluate

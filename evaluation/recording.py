@@ -15,6 +15,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from evaluation.results import Episode
 from evaluation.workers import Observation
 from pipeline.preprocess import upright
 from simulator.protocol import IMAGE_CONVENTION
@@ -147,12 +148,15 @@ class McapRecorder:
         return step * 10**9 // CONTROL_HZ
 
 
-def open_recorders(out_dir: Path, stem: str, video: bool, mcap: bool, metadata: dict[str, str]) -> list:
+def open_recorders(out_dir: Path, episode: Episode, video: bool, mcap: bool) -> list:
+    """The recorders asked for, writing `videos/<stem>.mp4` and `mcap/<stem>.mcap` under out_dir."""
     recorders = []
     if video:
         (out_dir / "videos").mkdir(parents=True, exist_ok=True)
-        recorders.append(VideoRecorder(out_dir / "videos" / f"{stem}.mp4"))
+        recorders.append(VideoRecorder(out_dir / "videos" / f"{episode.stem}.mp4"))
     if mcap:
         (out_dir / "mcap").mkdir(parents=True, exist_ok=True)
-        recorders.append(McapRecorder(out_dir / "mcap" / f"{stem}.mcap", metadata))
+        metadata = {"suite": episode.suite, "task": str(episode.task), "task_name": episode.task_name,
+                    "instruction": episode.language, "init_index": str(episode.init_index)}
+        recorders.append(McapRecorder(out_dir / "mcap" / f"{episode.stem}.mcap", metadata))
     return recorders

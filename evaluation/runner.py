@@ -10,6 +10,7 @@ import json
 import os
 import time
 from collections import deque
+from datetime import timedelta
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
@@ -109,8 +110,8 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     from simulator import list_tasks
 
     rank, world_size = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
-    if world_size > 1:
-        torch.distributed.init_process_group("gloo")
+    if world_size > 1:  # only for barriers; ranks may finish hours apart
+        torch.distributed.init_process_group("gloo", timeout=timedelta(hours=24))
     out = Path(config.out)
     settings = _settings(config)
     plan = plan_episodes(config.suite, _select_tasks(list_tasks(config.suite), config.tasks),
@@ -130,6 +131,9 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         from model.io import load_policy
 
         policy, meta = load_policy(config.checkpoint, device)
+        if "encoders" not in meta:
+            raise ValueError(f"{config.checkpoint}: its config.json names no frozen encoders ('encoders'), so the "
+                             f"image/text features it was trained on cannot be rebuilt; save it with stage two")
         # The compute dtype the cache was encoded with, so live tokens match the training features.
         image_encoder, text_encoder = load_encoders(meta["encoders"], device,
                                                     meta["encoders"].get("compute_dtype", "auto"))
@@ -141,9 +145,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
                 progress.update(result)
 
             run_episodes(todo, agent, pool, settings["max_steps"], on_result,
-                         lambda e: open_recorders(out, e.stem, config.video, config.mcap,
-                                                  {"suite": e.suite, "task": str(e.task), "task_name": e.task_name,
-                                                   "instruction": e.language, "init_index": str(e.init_index)}))
+                         lambda episode: open_recorders(out, episode, config.video, config.mcap))
     _barrier(world_size)
     if world_size > 1:
         torch.distributed.destroy_process_group()

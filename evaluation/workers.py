@@ -81,7 +81,7 @@ def _serve(conn, env_factory: EnvFactory) -> None:
                     if env_task != (suite, task):
                         if env is not None:
                             env.close()
-                        env, env_task = None, None
+                        env, env_task = None, None  # nothing stale is kept if the factory raises
                         env, env_task = env_factory(suite, task), (suite, task)
                     reply = env.reset(init_index)
                 elif cmd == "step":

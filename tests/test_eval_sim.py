@@ -144,7 +144,8 @@ class FaultyEnv(SimulatorEnv):
         return super().step(action)
 
 
-def test_faults_mark_their_episode_and_the_run_goes_on(checkpoint, tmp_path):
+def test_faults_mark_their_episode_and_the_run_goes_on(checkpoint, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
     out = tmp_path / "run"
     summary = evaluate(_config(checkpoint, out, episodes_per_task=3), env_factory=FaultyEnv)
     crashed, diverged, fine = _lines(out / "results.jsonl")
