@@ -4,6 +4,7 @@ a_i .. a_{i+H-1}, RGB targets at i+H. Windows are derived from episode lengths, 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -14,6 +15,9 @@ import torch
 from cache_schemas import Cache, CacheError, open_cache, v1
 
 NORMALIZED_STATS = ("action", "state_ee", "state_gripper", "state_joint")
+# Small arrays: a Zarr read costs ~1-2 ms whatever its size, so window mode reads them once per episode and
+# process (~60 bytes a frame: 40 MB for all of libero_90) instead of once per window.
+LOW_DIM = ("state/ee", "state/gripper", "action")
 
 
 @dataclass(frozen=True)
@@ -99,6 +103,8 @@ class WindowIndex:
         self.window_episode = np.concatenate([np.full(len(s), ep, np.int64) for ep, s in enumerate(starts)])
         self.window_start = np.concatenate(starts)
         self.window_split = self.episodes["split"][self.window_episode]
+        self._arrays: dict[tuple, object] = {}
+        self._low_dim: dict[tuple, dict] = {}
 
     def windows(self, split: str) -> np.ndarray:
         """Window ids of a split, in table order."""
@@ -112,9 +118,24 @@ class WindowIndex:
         return np.bincount(self.window_episode, minlength=len(self.episodes["length"]))
 
     def read(self, ep: int, name: str, start: int, stop: int) -> np.ndarray:
-        """Frames [start, stop) of array `name` of episode row `ep`: one cache read."""
-        return self.caches[self.episodes["cache"][ep]].frames(int(self.episodes["episode_index"][ep]), name,
-                                                             start, stop)
+        """Frames [start, stop) of array `name` of episode row `ep`: one cache read. Like Cache.frames, but
+        the opened Zarr arrays are kept (per process: DataLoader workers fork), which halves a small read."""
+        ci = int(self.episodes["cache"][ep])
+        shard, offset, length = self.caches[ci].episode(int(self.episodes["episode_index"][ep]))
+        if not 0 <= start <= stop <= length:
+            raise IndexError(f"episode row {ep}: frames [{start}, {stop}) outside [0, {length})")
+        key = (os.getpid(), ci, shard, name)
+        if key not in self._arrays:
+            self._arrays[key] = self.caches[ci].group(shard)[name]
+        return self._arrays[key][offset + start:offset + stop]
+
+    def low_dim(self, ep: int) -> dict[str, np.ndarray]:
+        """The LOW_DIM arrays of a whole episode, read on first use in this process."""
+        key = (os.getpid(), ep)
+        if key not in self._low_dim:
+            n = int(self.episodes["length"][ep])
+            self._low_dim[key] = {a: self.read(ep, a, 0, n) for a in LOW_DIM}
+        return self._low_dim[key]
 
     def text_embeds(self, ep: int) -> np.ndarray:
         return self.caches[self.episodes["cache"][ep]].text_embeds[self.episodes["task_index"][ep]]
@@ -138,7 +159,8 @@ def window_sample(index: WindowIndex, ep: int, u: int, frames: Callable[[str, in
 
 
 class WindowDataset(torch.utils.data.Dataset):
-    """Map-style: window id -> one sample, read with one slice per array."""
+    """Map-style: window id -> one sample, one slice read per image-token and RGB-target array (LOW_DIM
+    arrays come from the per-episode memo)."""
 
     def __init__(self, index: WindowIndex):
         self.index = index
@@ -148,7 +170,9 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, w: int) -> dict[str, torch.Tensor]:
         ep, u = int(self.index.window_episode[w]), int(self.index.window_start[w])
-        return window_sample(self.index, ep, u, lambda a, lo, hi: self.index.read(ep, a, lo, hi))
+        low = self.index.low_dim(ep)
+        return window_sample(self.index, ep, u,
+                             lambda a, lo, hi: low[a][lo:hi] if a in low else self.index.read(ep, a, lo, hi))
 
 
 class EpisodeDataset(torch.utils.data.Dataset):

@@ -12,7 +12,7 @@ from typing import Iterator
 import torch
 from torch.utils.data import DataLoader, default_collate
 
-from training.data import EpisodeDataset, WindowDataset, WindowIndex, buffered_sample
+from training.data import LOW_DIM, EpisodeDataset, WindowDataset, WindowIndex, buffered_sample
 from training.order import DataOrder
 
 Batch = dict[str, torch.Tensor]
@@ -67,9 +67,10 @@ def eval_batches(index: WindowIndex, batch_size: int, max_batches, workers: int 
 def bytes_per_window(index: WindowIndex, mode: str) -> float:
     """Bytes read from the cache per training window, over the train split, in either mode."""
     geometry, frame = index.geometry, index.frame_bytes()
-    if mode == "window":
-        return float(sum(frame[a] * n for a, _, _, n in geometry.reads()))
     eps = index.episodes_of("train")
-    counts = index.windows_per_episode[eps]
-    total = sum(frame[a] * (hi - lo) for n in counts for a, (lo, hi) in geometry.ranges(0, int(n)).items())
-    return total / float(counts.sum())
+    windows = float(index.windows_per_episode[eps].sum())
+    if mode == "window":  # image tokens and targets per window, LOW_DIM arrays once per episode
+        per_window = sum(frame[a] * n for a, _, _, n in geometry.reads() if a not in LOW_DIM)
+        return per_window + sum(frame[a] for a in LOW_DIM) * index.episodes["length"][eps].sum() / windows
+    return sum(frame[a] * (hi - lo) for ep in eps
+               for a, (lo, hi) in geometry.ranges(0, int(index.windows_per_episode[ep])).items()) / windows

@@ -1,0 +1,198 @@
+"""Benchmark of stage two. (1) Training samples/s of the `paper` network fed from the cache against online
+encoding (the frozen MAE ViT-B/16, random weights, run on the raw frames inside each step, as Seer trains), same
+batch and device, as a ratio beside the ratio FLOP counts predict. (2) Loader-only windows/s in both shuffle modes,
+as bytes/s against the raw read bandwidth of the cache's shard files (goal >= 80%). Ends with `RESULT {json}`.
+
+The bench cache is written by stage one with a 0-block ViT of ViT-B/16's token layout and width (its tokens cost
+a patch embedding): loading and training speed depend on token shapes, not values. Its text encoder is the tiny
+test one (E = 32 instead of 512: one Linear of the network is narrower)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from timm.models import build_model_with_cfg, generate_default_cfgs, register_model
+from timm.models.vision_transformer import VisionTransformer
+from torch.utils.flop_counter import FlopCounterMode
+
+from cache_schemas import open_cache
+from pipeline.build import CacheConfig, build_cache
+from pipeline.encoders import load_image_encoder
+from pipeline.libero_hdf5 import LiberoFile
+from pipeline.preprocess import preprocess_frames, rgb_targets
+from pipeline.synthetic import make_raw_suite
+from pipeline.tiny_encoders import save_tiny_encoders
+from training import TrainConfig, Trainer
+from training.loader import bytes_per_window, micro_batches
+
+BENCH_VIT = "vit_embed768_patch16_224"
+generate_default_cfgs({BENCH_VIT: {"num_classes": 0, "input_size": (3, 224, 224)}})
+
+
+@register_model
+def vit_embed768_patch16_224(pretrained: bool = False, **kwargs) -> VisionTransformer:
+    return build_model_with_cfg(VisionTransformer, BENCH_VIT, pretrained,
+                                **{**dict(patch_size=16, embed_dim=768, depth=0, num_heads=12, num_classes=0), **kwargs})
+
+
+def make_cache(work: Path, episodes: int, length: int) -> Path:
+    raw = make_raw_suite(work / "raw", [[length] * episodes])
+    text = save_tiny_encoders(work / "enc")["text"]
+    return build_cache(CacheConfig(raw_dir=raw, suite="bench", out=work / "cache", image_encoder=BENCH_VIT,
+                                   text_encoder=str(text), random_weights=True, device="cpu", dtype="float32",
+                                   batch_size=64, episodes_per_shard=episodes, val_fraction=0.0))
+
+
+class OnlineBatches:
+    """The cache's batches with the image tokens and RGB targets recomputed from raw frames in each step."""
+
+    def __init__(self, trainer: Trainer, raw: Path, device: torch.device, dtype: torch.dtype):
+        self.cache, self.index, self.trainer = trainer.caches[0], trainer.index, trainer
+        self.encoder = load_image_encoder("vit_base_patch16_224.mae", random=True, device=device, dtype=dtype)
+        e = self.cache.episodes
+        self.raw = {}
+        for ep, (f, key) in enumerate(zip(e["source_file"], e["demo_key"])):
+            file = LiberoFile(raw / str(f))
+            demo = file.load(str(key))
+            self.raw[ep] = (file.image_convention, demo.agentview_rgb, demo.eye_in_hand_rgb)
+        self.batches = micro_batches(trainer.order, 0, 0)
+
+    def images(self, windows: np.ndarray, frames: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """Preprocessed (N, 3, 224, 224) images of both cameras at `frames` relative to each window start."""
+        out = []
+        for cam in (1, 2):
+            per = [preprocess_frames(self.raw[int(self.index.window_episode[w])][cam]
+                                     [self.index.window_start[w] + frames.start:self.index.window_start[w] + frames.stop],
+                                     self.raw[int(self.index.window_episode[w])][0]) for w in windows]
+            out.append(torch.cat(per))
+        return out[0], out[1]
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        batch = next(self.batches)  # low-dimensional arrays and text; the token and target fields are replaced
+        b, c, h = len(batch["actions"]), self.trainer.cfg.context_steps, self.trainer.cfg.horizon
+        windows = np.random.default_rng(0).choice(len(self.index.window_start), b)
+        primary, wrist = self.images(windows, slice(0, c))
+        tokens = self.encoder.encode(torch.cat([primary, wrist]).to(self.encoder.device)).to(torch.float16)
+        batch["primary_tokens"], batch["wrist_tokens"] = tokens.unflatten(0, (2, b, c)).unbind(0)
+        target_p, target_w = self.images(windows, slice(c + h - 1, c + h))
+        batch["rgb_target"] = torch.cat([rgb_targets(target_p), rgb_targets(target_w)], 1).to(torch.float16)
+        return batch
+
+
+def step_times(trainer: Trainer, feeds: dict, steps: int) -> dict[str, float]:
+    """Median seconds per training step of each feed, steps interleaved (A B A B ...) so that a shared
+    machine's load shifts hit both alike; one warm-up step each."""
+    sync = torch.cuda.synchronize if trainer.device.type == "cuda" else (lambda: None)
+    times = {name: [] for name in feeds}
+    for i in range(steps + 1):
+        for name, batches in feeds.items():
+            sync()
+            start = time.perf_counter()
+            trainer.train_step(batches)
+            sync()
+            if i:
+                times[name].append(time.perf_counter() - start)
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
+def flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def loader_rate(trainer: Trainer, mode: str, workers: int) -> tuple[float, float]:
+    """(windows/s, bytes/window) of one mode's micro-batches over an epoch, nothing else done; timed from the
+    first batch on, so that worker start-up (once per epoch) is left out."""
+    trainer.order.mode = mode
+    batches = micro_batches(trainer.order, 0, 0, workers)
+    next(batches)
+    start, n = time.perf_counter(), 0
+    for batch in batches:
+        n += len(batch["actions"])
+    return n / (time.perf_counter() - start), bytes_per_window(trainer.index, mode)
+
+
+def raw_read_rate(cache_dir: Path, repeats: int = 3) -> float:
+    """Bytes/s of plainly reading the shard files (page cache warm, as for the loader)."""
+    files = [p for p in (cache_dir / "shards").rglob("*") if p.is_file() and p.name != "zarr.json"]
+    buf = bytearray(max(p.stat().st_size for p in files))
+    total, start = 0, time.perf_counter()
+    for _ in range(repeats):
+        for p in files:
+            with open(p, "rb", buffering=0) as f:
+                total += f.readinto(buf)
+    return total / (time.perf_counter() - start)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--steps", type=int, default=4)
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--length", type=int, default=60)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--device", default="auto")
+    args = p.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench_train_"))
+    try:
+        cache_dir = make_cache(work, args.episodes, args.length)
+        cfg = TrainConfig.preset("paper", caches=[cache_dir], out=work / "run", batch_size=args.batch_size,
+                                 grad_accum=1, workers=args.workers, device=args.device)
+        trainer = Trainer(cfg)
+        dtype = torch.bfloat16 if trainer.bf16 else torch.float32
+        online = OnlineBatches(trainer, work / "raw", trainer.device, dtype)
+        feeds = {"cache": micro_batches(trainer.order, 0, 0, args.workers, trainer.device.type == "cuda"),
+                 "online": online}
+        seconds = step_times(trainer, feeds, args.steps)
+        cache_sps, online_sps = args.batch_size / seconds["cache"], args.batch_size / seconds["online"]
+
+        batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
+        step_flops = flops(lambda: trainer.policy.compute_loss(batch)["loss"].backward())
+        trainer.optimizer.zero_grad(set_to_none=True)
+        c = cfg.context_steps
+        images = torch.zeros(2 * c * args.batch_size, 3, 224, 224, device=trainer.device)
+        encode_flops = flops(lambda: online.encoder.encode(images))
+
+        raw_bps = raw_read_rate(cache_dir)
+        loaders = {mode: loader_rate(trainer, mode, args.workers) for mode in ("window", "episode")}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    device = str(trainer.device) + (f" ({torch.cuda.get_device_name()})" if trainer.device.type == "cuda" else "")
+    result = {
+        "device": device, "bf16": trainer.bf16, "batch_size": args.batch_size, "steps": args.steps,
+        "cache_samples_per_s": round(cache_sps, 3), "online_samples_per_s": round(online_sps, 3),
+        "speedup": round(cache_sps / online_sps, 3),
+        "flop_speedup": round((step_flops + encode_flops) / step_flops, 3),
+        "train_gflop_per_sample": round(step_flops / args.batch_size / 1e9, 2),
+        "encode_gflop_per_sample": round(encode_flops / args.batch_size / 1e9, 2),
+        "raw_read_mb_per_s": round(raw_bps / 1e6, 1), "loader_workers": args.workers,
+        **{f"{m}_{k}": v for m, (wps, bpw) in loaders.items() for k, v in (
+            ("windows_per_s", round(wps, 1)), ("bytes_per_window", int(bpw)),
+            ("mb_per_s", round(wps * bpw / 1e6, 1)), ("of_raw_read", round(wps * bpw / raw_bps, 3)))},
+    }
+    print(f"\ntraining throughput, paper network, {device}, batch {args.batch_size}, bf16 {trainer.bf16}")
+    rows = [("from the cache", f"{cache_sps:10.3f} samples/s"), ("online MAE encoding", f"{online_sps:10.3f} samples/s"),
+            ("speedup (measured)", f"{cache_sps / online_sps:10.3f} x"),
+            ("speedup (FLOP counts)", f"{result['flop_speedup']:10.3f} x"),
+            ("raw shard read", f"{raw_bps / 1e6:10.1f} MB/s")]
+    for m, (wps, bpw) in loaders.items():
+        rows += [(f"loader, {m} mode", f"{wps:10.1f} windows/s  {bpw / 1e6:6.3f} MB/window  "
+                                        f"{wps * bpw / 1e6:8.1f} MB/s = {wps * bpw / raw_bps:6.1%} of raw (goal 80%)")]
+    for k, v in rows:
+        print(f"  {k:<24} {v}")
+    print("RESULT " + json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
