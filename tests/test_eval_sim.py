@@ -154,3 +154,66 @@ def test_faults_mark_their_episode_and_the_run_goes_on(checkpoint, tmp_path, mon
     assert diverged["init_index"] == 1 and diverged["steps"] == 1 and "SimulationUnstable" in diverged["error"]
     assert fine["init_index"] == 2 and fine["error"] is None and fine["steps"] == MAX_STEPS
     assert summary["errors"] == 2 and summary["episodes"] == 3 and summary["mean_success_rate"] == 0.0
+
+
+def test_a_checkpoint_whose_encoders_differ_is_refused(checkpoint, tmp_path):
+    from pipeline.encoders import EncoderMismatchError
+
+    altered = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, altered)
+    meta = json.loads((altered / "config.json").read_text())
+    meta["encoders"]["image"]["checksum"] = "sha256:" + "0" * 64
+    (altered / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(EncoderMismatchError, match="image encoder"):
+        evaluate(_config(altered, tmp_path / "run"))
+    del meta["encoders"]
+    (altered / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="names no frozen encoders"):
+        evaluate(_config(altered, tmp_path / "run2"))
+
+
+class InstantEnv:
+    """No simulator: init state i succeeds after 1 + i steps (for the torchrun split, where only logic counts)."""
+
+    def __init__(self, suite, task):
+        pass
+
+    def reset(self, init_index):
+        self._left = 1 + init_index
+        frame = np.zeros((128, 128, 3), np.uint8)
+        self._obs = {"primary": frame, "wrist": frame, "ee": np.zeros(6), "gripper": np.zeros(2)}
+        return self._obs
+
+    def step(self, action):
+        self._left -= 1
+        return self._obs, self._left == 0
+
+    def close(self):
+        pass
+
+
+def _rank(rank, port, checkpoint, out):
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    evaluate(_config(checkpoint, out, episodes_per_task=5), env_factory=InstantEnv)
+
+
+def test_torchrun_ranks_split_the_episodes_and_rank_0_summarizes(checkpoint, tmp_path):
+    import multiprocessing as mp
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    ranks = [ctx.Process(target=_rank, args=(r, port, checkpoint, tmp_path / "run")) for r in range(2)]
+    for p in ranks:
+        p.start()
+    for p in ranks:
+        p.join(timeout=300)
+    assert [p.exitcode for p in ranks] == [0, 0]
+    lines = _lines(tmp_path / "run" / "results.jsonl")
+    assert sorted(line["init_index"] for line in lines) == [0, 1, 2, 3, 4]  # each pair once, by one rank
+    assert {line["init_index"]: line["steps"] for line in lines} == {i: 1 + i for i in range(5)}
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["complete"] and summary["mean_success_rate"] == 1.0
