@@ -4,9 +4,9 @@ ViT-B/16 image encoder) against simulator time per step, and episodes per hour w
     python bench/eval_throughput.py [--envs 1 2] [--max-steps 6] [--episodes-per-env 1] [--cycles 1] [--device auto]
 
 Policy time per control step = encoding both camera frames (every step) + one chunk (20 Euler steps) per
-EXECUTED_ACTIONS steps, measured through the evaluator's `Agent`, batched over the environments. Episodes per hour are measured on short episodes (reset
-included) with the real loop (`run_episodes` over worker processes), and projected for full-length episodes
-of the suite from the per-step and per-reset times. Prints a table and, last, one line `RESULT {json}`.
+EXECUTED_ACTIONS steps, measured through the evaluator's `Agent`, batched over the environments. Episodes per
+hour are measured on short episodes (reset included) with the real loop (`run_episodes` over worker
+processes), and projected for full-length episodes of the suite from the per-step and per-reset times. Prints a table and, last, one line `RESULT {json}`.
 """
 
 from __future__ import annotations

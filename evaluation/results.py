@@ -51,7 +51,8 @@ class EpisodeResult:
 
 def plan_episodes(suite: str, tasks, first_init: int, count: int) -> list[Episode]:
     """(task, init state) pairs in task-major order; `tasks` are `simulator.tasks.TaskInfo`s."""
-    return [Episode(suite, t.index, t.name, t.language, i) for t in tasks for i in range(first_init, first_init + count)]
+    inits = range(first_init, first_init + count)
+    return [Episode(suite, t.index, t.name, t.language, i) for t in tasks for i in inits]
 
 
 def shard(episodes: list[Episode], rank: int, world_size: int) -> list[Episode]:

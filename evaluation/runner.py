@@ -6,6 +6,7 @@ from a config: the episode plan and its split across torchrun ranks, checkpoint 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -21,10 +22,11 @@ from evaluation.agent import Agent
 from evaluation.recording import open_recorders
 from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
 from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
+from model.io import WEIGHTS, load_policy
 from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, MAX_POLICY_STEPS, SUITES
 
 # Settings that change what an episode's result means: a resumed run must use the same ones.
-_RESUME_KEYS = ("checkpoint", "suite", "max_steps", "ensemble_k")
+_RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k")
 
 
 @dataclass
@@ -128,8 +130,6 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     if device.type == "cuda" and device.index is None:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     if todo:
-        from model.io import load_policy
-
         policy, meta = load_policy(config.checkpoint, device)
         if "encoders" not in meta:
             raise ValueError(f"{config.checkpoint}: its config.json names no frozen encoders ('encoders'), so the "
@@ -167,9 +167,18 @@ def _settings(config: EvalConfig) -> dict:
         raise ValueError("--num-envs and --max-steps must be >= 1")
     settings = {k: v for k, v in asdict(config).items() if k != "reply_timeout_s"}
     settings["checkpoint"] = str(Path(config.checkpoint).resolve())
+    settings["weights_sha256"] = _sha256(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
     settings["out"] = str(config.out)
     settings["max_steps"] = config.max_steps or MAX_POLICY_STEPS[config.suite]
     return settings
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 24):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _select_tasks(tasks: list, indices: Optional[list[int]]) -> list:
