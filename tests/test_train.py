@@ -172,10 +172,12 @@ def test_only_trainable_modules_are_built(cache_dir, tmp_path):
     assert not {n for n in names if "VisionTransformer" in n or "CLIP" in n}, names  # no frozen encoder
 
 
-def test_resume_is_exact(cache_dir, tmp_path):
-    """Stopped at step 7 (mid epoch 0, 11 steps per epoch) and resumed, a run reaches the same step-14 state."""
+@pytest.mark.parametrize("shuffle", ["window", "episode"])
+def test_resume_is_exact(cache_dir, tmp_path, shuffle):
+    """Stopped at step 7 (mid epoch 0, 11 or 10 steps per epoch) and resumed, a run reaches the same step-14
+    state as without the stop."""
     cfg = dict(max_steps=14, batch_size=2, grad_accum=2, save_every=7, keep=5, ema_decay=0.9, log_every=7,
-               val_every=100)
+               val_every=100, shuffle=shuffle, shuffle_episodes=2)
     whole = train(tiny(cache_dir, tmp_path / "whole", **cfg))
     part = tmp_path / "part"
     (part / "checkpoints").mkdir(parents=True)

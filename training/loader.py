@@ -7,10 +7,12 @@ episode mode: a DataLoader over EpisodeDataset loads whole episodes in workers (
 
 from __future__ import annotations
 
+import queue
+import threading
 from typing import Iterator
 
 import torch
-from torch.utils.data import DataLoader, default_collate
+from torch.utils.data import DataLoader
 
 from training.data import LOW_DIM, EpisodeDataset, WindowDataset, WindowIndex, buffered_sample
 from training.order import DataOrder
@@ -38,7 +40,7 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
             continue
         groups.append((eps, windows[first:]))
         first = 0
-    yield from _episode_batches(order.index, groups, order.batch_size, workers, pin)
+    yield from in_background(_episode_batches(order.index, groups, order.batch_size, workers, pin))
 
 
 def _episode_batches(index: WindowIndex, groups, batch_size: int, workers: int, pin: bool) -> Iterator[Batch]:
@@ -48,11 +50,50 @@ def _episode_batches(index: WindowIndex, groups, batch_size: int, workers: int, 
         buffer = {int(e): next(episodes) for e in eps}
         for w in windows:
             ep = int(index.window_episode[w])
-            pending.append(buffered_sample(index, ep, int(index.window_start[w]), buffer[ep]))
+            pending.append(buffered_sample(index, ep, int(index.window_start[w]), buffer[ep]))  # views
             if len(pending) == batch_size:
-                batch = default_collate(pending)
+                yield _stack(pending, pin)
                 pending = []
-                yield {k: v.pin_memory() for k, v in batch.items()} if pin else batch
+
+
+def _stack(samples: list[Batch], pin: bool) -> Batch:
+    """default_collate with one copy: straight into (pinned) batch memory."""
+    out = {}
+    for k, first in samples[0].items():
+        dest = torch.empty((len(samples), *first.shape), dtype=first.dtype, pin_memory=pin)
+        out[k] = torch.stack([s[k] for s in samples], out=dest)
+    return out
+
+
+def in_background(batches: Iterator[Batch], depth: int = 4) -> Iterator[Batch]:
+    """Runs an iterator in a thread, `depth` items ahead: episode mode cuts and copies its windows there
+    (torch copies release the GIL) while the training step runs."""
+    items: queue.Queue = queue.Queue(depth)
+    stop, end = threading.Event(), object()
+
+    def produce() -> None:
+        try:
+            for item in batches:
+                while not stop.is_set():
+                    try:
+                        items.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            items.put(end)
+        except BaseException as e:  # re-raised in the consumer
+            items.put(e)
+
+    threading.Thread(target=produce, daemon=True, name="episode-batches").start()
+    try:
+        while (item := items.get()) is not end:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
 
 
 def eval_batches(index: WindowIndex, batch_size: int, max_batches, workers: int = 0, pin: bool = False
