@@ -56,13 +56,44 @@ class _Running:
     acting: bool = False  # False while its reset is outstanding
 
 
+class BrokenSetup(RuntimeError):
+    """Many episodes in a row ended in an error: the setup is broken (rendering, assets, memory), not an episode."""
+
+
+class _HoldErrors:
+    """Passes results on, holding errors back until a clean episode ends. `limit` errors in a row abort the
+    run with those episodes unrecorded, so a broken setup cannot fill results.jsonl with errors that a
+    `--resume` would then skip; the held ones are lost if the process dies, and simply rerun on resume."""
+
+    def __init__(self, on_result: Callable[[EpisodeResult], None], limit: int):
+        self._on_result, self._limit, self._held = on_result, limit, []
+
+    def __call__(self, result: EpisodeResult) -> None:
+        if result.error is None:
+            self.flush()
+            self._on_result(result)
+            return
+        self._held.append(result)
+        if len(self._held) >= self._limit:
+            raise BrokenSetup(f"{len(self._held)} episodes in a row ended in an error, the last: {result.error!r}. "
+                              f"Stopping: these episodes are not recorded; fix the setup and rerun with --resume.")
+
+    def flush(self) -> None:
+        for result in self._held:
+            self._on_result(result)
+        self._held.clear()
+
+
 def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps: int,
                  on_result: Callable[[EpisodeResult], None],
-                 recorders_for: Callable[[Episode], list] = lambda episode: []) -> None:
+                 recorders_for: Callable[[Episode], list] = lambda episode: [],
+                 max_error_streak: Optional[int] = None) -> None:
     """Run every episode on the pool's environments. Each loop iteration steps all acting environments
     once (one batched encoder call, one batched policy call for those due to replan) and picks up the
-    environments whose reset finished meanwhile, so a slow reset does not stall the others."""
+    environments whose reset finished meanwhile, so a slow reset does not stall the others.
+    `max_error_streak` errors in a row (default max(5, 2 x envs)) raise BrokenSetup."""
     queue, running = deque(episodes), {}
+    report = _HoldErrors(on_result, max_error_streak or max(5, 2 * pool.size))
 
     def launch(slot: int) -> None:
         if queue:
@@ -75,7 +106,7 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
         outcome = "error" if error else "success" if success else "failure"
         for recorder in run.recorders:
             recorder.finish(run.steps, obs, outcome)
-        on_result(EpisodeResult.of(run.episode, success, run.steps, time.perf_counter() - run.started, error))
+        report(EpisodeResult.of(run.episode, success, run.steps, time.perf_counter() - run.started, error))
         launch(slot)
 
     for slot in range(pool.size):
@@ -104,6 +135,7 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
             for recorder in running[slot].recorders:
                 recorder.record(running[slot].steps, fresh[slot], action, chunk)
             pool.send(slot, "step", action)
+    report.flush()
 
 
 def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Optional[dict]:

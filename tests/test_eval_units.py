@@ -205,10 +205,12 @@ def test_agent_replans_each_slot_on_its_own_schedule():
 
 # ---- the episode loop over worker processes --------------------------------------------------------------
 class FakeEnv:
-    """Episode (task, init) ends with done after 2 + init steps. Task 8 raises in step 1; task 9 kills its
-    worker process in step 1 (a segfaulting simulator)."""
+    """Episode (task, init) ends with done after 2 + init steps. Task 7 cannot be built (a broken setup),
+    task 8 raises in step 1, task 9 kills its worker process in step 1 (a segfaulting simulator)."""
 
     def __init__(self, suite, task):
+        if task == 7:
+            raise RuntimeError("EGL: no display")
         self.task = task
 
     def reset(self, init_index):
@@ -243,3 +245,15 @@ def test_run_episodes_records_success_failure_errors_and_restarts_dead_workers()
     assert got[(8, 0)] == (False, 0, "FloatingPointError: simulation diverged")
     assert got[(9, 0)][:2] == (False, 0) and "exit code 3" in got[(9, 0)][2]
     assert len(results) == len(episodes)
+
+
+def test_a_streak_of_errors_aborts_the_run_without_recording_it():
+    from evaluation.runner import BrokenSetup
+
+    episodes = [Episode("libero_spatial", t, f"t{t}", "go", i) for t, i in [(8, 0), (0, 0), (8, 1), (7, 0), (7, 1),
+                                                                            (7, 2), (0, 1)]]
+    results, agent = [], Agent(StandInPolicy(), StandInImageEncoder(), StandInTextEncoder(), torch.device("cpu"))
+    with EnvPool(1, FakeEnv, reply_timeout_s=120) as pool, pytest.raises(BrokenSetup, match="EGL: no display"):
+        run_episodes(episodes, agent, pool, max_steps=4, on_result=results.append, max_error_streak=3)
+    # the lone error before a clean episode is recorded; the streak (8, 1), (7, 0), (7, 1) is not
+    assert [(r.task, r.init_index, r.error is None) for r in results] == [(8, 0, False), (0, 0, True)]
