@@ -112,13 +112,11 @@ def flops(fn) -> int:
 
 
 def loader_rate(trainer: Trainer, mode: str, workers: int) -> tuple[float, float]:
-    """(windows/s, bytes/window) of one mode's micro-batches over an epoch, nothing else done; timed from the
-    first batch on, so that worker start-up (once per epoch) is left out."""
+    """(windows/s, bytes/window) of one whole epoch of one mode's micro-batches, nothing else done; worker
+    start-up (once per epoch) included."""
     trainer.order.mode = mode
-    batches = micro_batches(trainer.order, 0, 0, workers)
-    next(batches)
     start, n = time.perf_counter(), 0
-    for batch in batches:
+    for batch in micro_batches(trainer.order, 0, 0, workers):
         n += len(batch["actions"])
     return n / (time.perf_counter() - start), bytes_per_window(trainer.index, mode)
 
@@ -139,7 +137,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--steps", type=int, default=4)
-    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--length", type=int, default=60)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="auto")
@@ -148,7 +146,7 @@ def main() -> None:
     try:
         cache_dir = make_cache(work, args.episodes, args.length)
         cfg = TrainConfig.preset("paper", caches=[cache_dir], out=work / "run", batch_size=args.batch_size,
-                                 grad_accum=1, workers=args.workers, device=args.device)
+                                 grad_accum=1, workers=args.workers, device=args.device, shuffle_episodes=4)
         trainer = Trainer(cfg)
         dtype = torch.bfloat16 if trainer.bf16 else torch.float32
         online = OnlineBatches(trainer, work / "raw", trainer.device, dtype)
