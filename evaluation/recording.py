@@ -13,7 +13,9 @@ from pathlib import Path
 from typing import Optional
 
 import cv2
+import imageio_ffmpeg
 import numpy as np
+from mcap.writer import Writer
 
 from evaluation.results import Episode
 from evaluation.workers import Observation
@@ -33,10 +35,7 @@ def _upright_views(obs: Observation) -> tuple[np.ndarray, np.ndarray]:
 
 class VideoRecorder:
     def __init__(self, path: Path):
-        import imageio_ffmpeg
-
         self.path, self._partial = Path(path), Path(path).with_suffix(".partial.mp4")
-        self._imageio_ffmpeg = imageio_ffmpeg
         self._writer, self._last = None, None
 
     def record(self, step: int, obs: Observation, action: np.ndarray, chunk: Optional[np.ndarray]) -> None:
@@ -65,7 +64,7 @@ class VideoRecorder:
     def _write(self, frame: np.ndarray) -> None:
         if self._writer is None:
             h, w = frame.shape[:2]
-            self._writer = self._imageio_ffmpeg.write_frames(
+            self._writer = imageio_ffmpeg.write_frames(
                 str(self._partial), (w, h), fps=CONTROL_HZ, codec="libx264", pix_fmt_out="yuv420p",
                 macro_block_size=1, ffmpeg_log_level="error")
             self._writer.send(None)  # start the generator
@@ -100,8 +99,6 @@ CAMERA_TOPICS = {"primary": "/camera/primary", "wrist": "/camera/wrist"}
 
 class McapRecorder:
     def __init__(self, path: Path, metadata: dict[str, str]):
-        from mcap.writer import Writer
-
         self.path, self._partial = Path(path), Path(path).with_suffix(".partial.mcap")
         self._file = open(self._partial, "wb")
         self._writer = Writer(self._file)

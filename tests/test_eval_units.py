@@ -257,3 +257,29 @@ def test_a_streak_of_errors_aborts_the_run_without_recording_it():
         run_episodes(episodes, agent, pool, max_steps=4, on_result=results.append, max_error_streak=3)
     # the lone error before a clean episode is recorded; the streak (8, 1), (7, 0), (7, 1) is not
     assert [(r.task, r.init_index, r.error is None) for r in results] == [(8, 0, False), (0, 0, True)]
+
+
+# ---- recordings ------------------------------------------------------------------------------------------
+def test_recordings_of_an_episode_that_ends_in_an_error(tmp_path):
+    from mcap.reader import make_reader
+
+    from evaluation.recording import open_recorders
+
+    episode = Episode("libero_goal", 2, "t2", "open the drawer", 7)
+    recorders = open_recorders(tmp_path, episode, video=True, mcap=True)
+    for step in range(3):
+        for recorder in recorders:
+            recorder.record(step, _obs(step, value=50 * step), np.zeros(7), np.zeros((7, 7)) if step == 0 else None)
+    assert sorted(p.name for p in tmp_path.rglob("*.partial.*")) == ["libero_goal_task02_init07.partial.mcap",
+                                                                     "libero_goal_task02_init07.partial.mp4"]
+    for recorder in recorders:
+        recorder.finish(3, None, "error")  # the worker died: no final observation
+    assert not list(tmp_path.rglob("*.partial.*"))
+    assert (tmp_path / "videos" / "libero_goal_task02_init07.mp4").stat().st_size > 0
+    with open(tmp_path / "mcap" / "libero_goal_task02_init07.mcap", "rb") as f:
+        reader = make_reader(f)
+        [metadata] = list(reader.iter_metadata())
+        topics = [channel.topic for _, channel, _ in reader.iter_messages()]
+    assert metadata.metadata["instruction"] == "open the drawer" and metadata.metadata["init_index"] == "7"
+    assert topics.count("/camera/primary") == 3 and topics.count("/predicted_chunk") == 1
+    assert topics[-1] == "/outcome"
