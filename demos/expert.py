@@ -36,6 +36,7 @@ class PickPlaceExpert:
     def __init__(self, pick_object: str, place_target: str, plan: GraspPlan = GraspPlan()):
         self.pick_object, self.place_target, self.plan = pick_object, place_target, plan
         self.phase_index, self.phase_steps = 0, 0
+        self.grasp_z: float | None = None  # object height when the lift starts
 
     @property
     def phase(self) -> str:
@@ -57,10 +58,10 @@ class PickPlaceExpert:
         elif phase == "close":
             goal, gripper = eef, GRIPPER_CLOSE
         elif phase == "lift":
-            goal, gripper = np.array([eef[0], eef[1], target[2] + p.hover_height + p.grasp_height]), GRIPPER_CLOSE
+            goal, gripper = np.array([eef[0], eef[1], self._carry_height(obj, target)]), GRIPPER_CLOSE
         elif phase == "carry":
             goal = eef + [object_to_target[0], object_to_target[1], 0.0]
-            goal[2] = target[2] + p.hover_height + p.grasp_height
+            goal[2] = self._carry_height(obj, target)
             gripper = GRIPPER_CLOSE
         elif phase == "lower":
             goal, gripper = eef + object_to_target + [0, 0, p.place_height], GRIPPER_CLOSE
@@ -73,6 +74,12 @@ class PickPlaceExpert:
         error = goal - eef
         self._advance(abs(error[2]) if phase == "lower" else float(np.linalg.norm(error)))
         return action
+
+    def _carry_height(self, obj: np.ndarray, target: np.ndarray) -> float:
+        """Eef height while carrying: hover height above the higher of where the object was grasped and the target."""
+        if self.grasp_z is None:
+            self.grasp_z = float(obj[2])
+        return max(self.grasp_z, float(target[2])) + self.plan.hover_height + self.plan.grasp_height
 
     def _advance(self, distance: float) -> None:
         self.phase_steps += 1
