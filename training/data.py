@@ -103,6 +103,7 @@ class WindowIndex:
         self.window_episode = np.concatenate([np.full(len(s), ep, np.int64) for ep, s in enumerate(starts)])
         self.window_start = np.concatenate(starts)
         self.window_split = self.episodes["split"][self.window_episode]
+        self.windows_per_episode = np.array([len(s) for s in starts], np.int64)
         self._arrays: dict[tuple, object] = {}
         self._low_dim: dict[tuple, dict] = {}
 
@@ -112,10 +113,6 @@ class WindowIndex:
 
     def episodes_of(self, split: str) -> np.ndarray:
         return np.flatnonzero((self.episodes["split"] == split) & (self.windows_per_episode > 0))
-
-    @property
-    def windows_per_episode(self) -> np.ndarray:
-        return np.bincount(self.window_episode, minlength=len(self.episodes["length"]))
 
     def read(self, ep: int, name: str, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) of array `name` of episode row `ep`: one cache read. Like Cache.frames, but
