@@ -229,6 +229,11 @@ def test_init_fine_tunes_and_refuses_other_encoders_or_schema(cache_dir, tmp_pat
     assert all(torch.equal(start[k], v) for k, v in net.items())
     assert tuned.policy.stats["action"]["mean"] == open_cache(other).stats["action"]["mean"]
     assert tuned.step == 0 and not tuned.optimizer.state
+    # both caches at once: windows of both, statistics pooled
+    both = Trainer(TrainConfig.preset("tiny", caches=[cache_dir, other], out=tmp_path / "both", device="cpu"))
+    caches = [open_cache(cache_dir), open_cache(other)]
+    assert len(both.order.windows) == sum(c.manifest["counts"]["train_windows"] for c in caches)
+    assert both.policy.stats["action"]["count"] == sum(c.stats["action"]["count"] for c in caches)
 
     bad = tmp_path / "bad"
     shutil.copytree(pretrained, bad)

@@ -1,9 +1,9 @@
 """Micro-batch iterators over a DataOrder, from any position of an epoch.
 
-window mode: a DataLoader over WindowDataset, one slice read per array per window (a window's C context frames
-  are read again by the C-1 windows that overlap it).
+window mode: a DataLoader over WindowDataset, one slice read per image-token / RGB-target array per window (a
+  context frame is read again by each of the C windows that hold it).
 episode mode: a DataLoader over EpisodeDataset loads whole episodes in workers (each frame read once per pass);
-  the main process cuts the windows of a buffer of episodes in the shuffled order."""
+  a thread of the main process cuts the windows of a buffer of episodes in the shuffled order."""
 
 from __future__ import annotations
 
