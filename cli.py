@@ -107,7 +107,7 @@ def params(
 def train(
     cache: List[Path] = typer.Option(..., help="Cache directory (repeatable: caches of the same encoders pool)."),
     out: Path = typer.Option(..., help="Run directory: checkpoints/, metrics.jsonl, tensorboard/."),
-    preset: str = typer.Option("tiny", help="Training preset: tiny | paper | paper-finetune."),
+    preset: str = typer.Option("paper", help="Training preset: paper | paper-finetune | tiny (tests, smoke runs)."),
     init: Optional[Path] = typer.Option(None, help="Checkpoint to fine-tune from (weights only)."),
     resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
     epochs: Optional[float] = typer.Option(None, help="Epochs over the train split (default: the preset's)."),
