@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from simulator.protocol import CAMERA_SIZE, INIT_STATES_PER_TASK
 
 # Rim offsets the probe tries, in this order: the bowl's rim polygon and its yaw make the best one vary.
 GRASP_OFFSETS_Y = (0.045, 0.04, 0.05, 0.035, 0.055)
+EPISODES_DIR = ".episodes"  # finished episodes of a run in progress; rerunning the command resumes from them
 
 
 @dataclass
@@ -133,11 +135,37 @@ class EpisodeResult:
     steps: int
 
 
-def _record_init_states(suite: str, task_index: int, init_indices: list[int], noise: float, seed: int):
-    """Worker: probe and record a run of init states of one task; returns [(result, demo or None)]."""
-    episodes = []
+def _episode_file(out: Path, task_index: int, init_index: int) -> Path:
+    return Path(out) / EPISODES_DIR / f"task{task_index:03d}_init{init_index:02d}.npz"
+
+
+def _save_episode(path: Path, result: EpisodeResult, demo: RawDemo | None) -> None:
+    """One finished episode (its demo if recorded), written atomically: a crash loses at most the one running."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {} if demo is None else {f.name: np.asarray(getattr(demo, f.name)) for f in fields(RawDemo)}
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez(tmp, result=np.array(json.dumps(asdict(result))), **arrays)
+    tmp.replace(path)
+
+
+def _load_episode(path: Path) -> tuple[EpisodeResult, RawDemo | None]:
+    with np.load(path, allow_pickle=False) as data:
+        result = EpisodeResult(**json.loads(str(data["result"])))
+        demo = RawDemo(**{f.name: data[f.name] for f in fields(RawDemo)}) if result.success else None
+    if demo is not None:
+        demo.model_file = str(demo.model_file)
+    return result, demo
+
+
+def _record_init_states(suite: str, task_index: int, init_indices: list[int], noise: float, seed: int,
+                        out: Path) -> list[EpisodeResult]:
+    """Worker: probe and record a run of init states of one task, each saved as it finishes; init states
+    already saved by an earlier (interrupted) run are skipped."""
+    todo = [i for i in init_indices if not _episode_file(out, task_index, i).is_file()]
+    if not todo:
+        return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
     with LiberoEnv(suite, task_index, render=False) as probe_env, LiberoEnv(suite, task_index) as record_env:
-        for init_index in init_indices:
+        for init_index in todo:
             episode_seed = noise_seed(seed, task_index, init_index)
             t0 = time.perf_counter()
             chosen, tries = None, 0
@@ -157,12 +185,12 @@ def _record_init_states(suite: str, task_index: int, init_indices: list[int], no
             success = recorded is not None and recorded.success
             result = EpisodeResult(task_index, init_index, success, chosen, tries, t1 - t0, t2 - t1,
                                    recorded.steps if recorded else 0)
-            episodes.append((result, recorded.demo if success else None))
+            _save_episode(_episode_file(out, task_index, init_index), result, recorded.demo if success else None)
             print(f"[demo-data] task {task_index} init {init_index}: "
                   f"{'recorded' if success else 'FAILED'} (offset {chosen}, {tries} probe tries, "
                   f"{recorded.steps if recorded else 0} steps, {t1 - t0:.1f}s probe + {t2 - t1:.1f}s record)",
                   flush=True)
-    return episodes
+    return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
 
 
 def _split(items: list[int], parts: int) -> list[list[int]]:
@@ -177,7 +205,14 @@ def record_demos(cfg: DemoDataConfig) -> dict:
     if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
         raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
                          f"each task has 0..{INIT_STATES_PER_TASK - 1}")
-    jobs = [(cfg.suite, t, chunk, cfg.noise, cfg.seed) for t in cfg.tasks
+    settings = {"suite": cfg.suite, "noise": cfg.noise, "seed": cfg.seed}
+    settings_file = out / EPISODES_DIR / "settings.json"
+    if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
+        raise ValueError(f"{out} holds episodes of an interrupted run with other settings "
+                         f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
+    settings_file.parent.mkdir(parents=True, exist_ok=True)
+    settings_file.write_text(json.dumps(settings))
+    jobs = [(cfg.suite, t, chunk, cfg.noise, cfg.seed, out) for t in cfg.tasks
             for chunk in _split(init_indices, max(1, cfg.workers))]
     if cfg.workers > 1:
         # spawn, not fork: each worker opens its own MuJoCo/EGL context.
@@ -185,18 +220,20 @@ def record_demos(cfg: DemoDataConfig) -> dict:
             outputs = pool.starmap(_record_init_states, jobs)
     else:
         outputs = [_record_init_states(*job) for job in jobs]
-    episodes = [episode for output in outputs for episode in output]
+    results = [r for output in outputs for r in output]
     summary = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "tasks": {}}
     for task_index in cfg.tasks:
         task = task_info(cfg.suite, task_index)
-        results = sorted((r for r, _ in episodes if r.task_index == task_index), key=lambda r: r.init_index)
-        demos = {r.init_index: d for r, d in episodes if r.task_index == task_index and d is not None}
-        entry = {"name": task.name, "recorded_init_indices": sorted(demos),
-                 "failed_init_indices": [r.init_index for r in results if not r.success],
-                 "episodes": [asdict(r) for r in results]}
-        if demos:  # demos in init-state order: demo_i is the i-th recorded init state
-            entry["file"] = str(write_task_file(out, task, [demos[i] for i in sorted(demos)]))
+        mine = sorted((r for r in results if r.task_index == task_index), key=lambda r: r.init_index)
+        recorded = [r.init_index for r in mine if r.success]
+        entry = {"name": task.name, "recorded_init_indices": recorded,
+                 "failed_init_indices": [r.init_index for r in mine if not r.success],
+                 "episodes": [asdict(r) for r in mine]}
+        if recorded:  # demos in init-state order: demo_i is the i-th recorded init state
+            demos = [_load_episode(_episode_file(out, task_index, i))[1] for i in recorded]
+            entry["file"] = str(write_task_file(out, task, demos))
         summary["tasks"][task.name] = entry
-        print(f"[demo-data] {task.name}: {len(demos)}/{len(results)} episodes recorded", flush=True)
+        print(f"[demo-data] {task.name}: {len(recorded)}/{len(mine)} episodes recorded", flush=True)
     (out / "demo_data_summary.json").write_text(json.dumps(summary, indent=1))
+    shutil.rmtree(out / EPISODES_DIR, ignore_errors=True)  # every episode is in its task file now
     return summary

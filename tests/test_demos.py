@@ -95,3 +95,16 @@ def test_first_recorded_frame_is_the_evaluators_first_frame_and_labels_are_clean
         np.testing.assert_array_equal(g["obs/ee_states"][0], state["ee"])
         np.testing.assert_array_equal(g["obs/gripper_states"][0], state["gripper"])
         np.testing.assert_array_equal(g["actions"][0], clean_first_action)  # recorded with noise=0.3
+
+
+def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, tmp_path):
+    from demos.record import EpisodeResult, _episode_file, _load_episode, _record_init_states, _save_episode
+
+    _, demo = recorded
+    result = EpisodeResult(0, 7, True, 0.045, 1, 3.0, 30.0, len(demo.actions))
+    _save_episode(_episode_file(tmp_path, 0, 7), result, demo)
+    loaded_result, loaded = _load_episode(_episode_file(tmp_path, 0, 7))
+    assert loaded_result == result and loaded.model_file == demo.model_file
+    np.testing.assert_array_equal(loaded.agentview_rgb, demo.agentview_rgb)
+    # A rerun finds init state 7 done: no simulator is built, the saved result comes back.
+    assert _record_init_states("libero_spatial", 0, [7], 0.0, 0, tmp_path) == [result]
