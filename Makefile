@@ -29,13 +29,13 @@ inspect:
 	$(WORLDDIT) inspect $(CACHE)
 
 train:
-	$(WORLDDIT) train --cache $(CACHE) --out $(RUN) --preset paper
+	$(WORLDDIT) train --cache $(CACHE) --out $(RUN) --preset paper --resume
 
 pretrain:
-	$(WORLDDIT) train --cache cache/libero_90 --out runs/libero_90 --preset paper
+	$(WORLDDIT) train --cache cache/libero_90 --out runs/libero_90 --preset paper --resume
 
 finetune:
-	$(WORLDDIT) train --cache $(CACHE) --out runs/$(SUITE)-finetune --preset paper-finetune --init $(PRETRAIN_CKPT)
+	$(WORLDDIT) train --cache $(CACHE) --out runs/$(SUITE)-finetune --preset paper-finetune --init $(PRETRAIN_CKPT) --resume
 
 eval:
 	$(WORLDDIT) eval $(CKPT) --suite $(SUITE) --out $(EVAL_OUT)
@@ -43,8 +43,43 @@ eval:
 params:
 	$(WORLDDIT) params --preset paper
 
+# Several GPUs: torchrun --nproc-per-node 8 -m cli train ... (paper fine-tune: 32 x 2 x 8 GPUs = 512).
+
 # ---- the embedded end-to-end demo (CPU, no downloads) -------------------------------------------------------
-# (demo targets: see below)
+# Scripted demonstrations of one libero_spatial task recorded in the simulator (init states 0 .. N-1), a small
+# image encoder pretrained as an MAE on their frames, stage one, stage two (`tiny` preset) and stage three on
+# init states never demonstrated. Real runs use the pretrained MAE ViT-B/16 and CLIP encoders instead.
+DEMO            ?= demo_out
+DEMO_SUITE      ?= libero_spatial
+DEMO_TASK       ?= 0
+DEMO_EPISODES   ?= 40
+DEMO_NOISE      ?= 0.0
+DEMO_MAE_STEPS  ?= 1500
+DEMO_STEPS      ?= 3000
+DEMO_BATCH      ?= 32
+DEMO_EVAL_ENVS  ?= 2
+DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
+                  --text-encoder $(DEMO)/encoders/text
+
+demo:
+	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations ($(DEMO_SUITE) task $(DEMO_TASK), init states 0..$$(($(DEMO_EPISODES)-1)))"
+	$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
+	    --noise $(DEMO_NOISE) --out $(DEMO)/raw
+	@echo "== 2/6 tiny encoders: an MAE-pretrained 64-wide ViT on these frames + a tiny random CLIP text tower"
+	$(WORLDDIT) tiny-encoders $(DEMO)/encoders
+	$(WORLDDIT) pretrain-encoder $(DEMO)/raw --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS)
+	@echo "== 3/6 stage one: cache"
+	$(WORLDDIT) cache $(DEMO)/raw --suite $(DEMO_SUITE) --out $(DEMO)/cache $(DEMO_ENC) --val-fraction 0.05 --overwrite
+	@echo "== 4/6 stage two: train (tiny preset)"
+	$(WORLDDIT) train --cache $(DEMO)/cache --out $(DEMO)/run --preset tiny --max-steps $(DEMO_STEPS) \
+	    --batch-size $(DEMO_BATCH) --save-every 1000 --val-every 500 --log-every 50
+	@echo "== 5/6 stage three: held-out init states $(DEMO_EPISODES)..49"
+	$(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+	    --first-init $(DEMO_EPISODES) --episodes-per-task $$((50-$(DEMO_EPISODES))) --num-envs $(DEMO_EVAL_ENVS) \
+	    --video --out $(DEMO)/eval_heldout
+	@echo "== 6/6 stage three: demonstrated init states 0..9"
+	$(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+	    --first-init 0 --episodes-per-task 10 --num-envs $(DEMO_EVAL_ENVS) --out $(DEMO)/eval_seen
 
 bench:
 	$(PYTHON) bench/cache_build.py

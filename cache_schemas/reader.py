@@ -43,6 +43,7 @@ class Cache:
             check_table(table, spec, f"{self.root / name}")
         self.instructions = [str(s) for s in tasks["instruction"][np.argsort(tasks["task_index"])]]
         self._groups: dict[int, object] = {}
+        self._arrays: dict[tuple[int, str], object] = {}
         self._pid = os.getpid()
         problems = self.check_shards(deep=deep)
         if problems:
@@ -91,7 +92,7 @@ class Cache:
         import zarr
 
         if os.getpid() != self._pid:  # forked into a DataLoader worker: open our own handles
-            self._groups, self._pid = {}, os.getpid()
+            self._groups, self._arrays, self._pid = {}, {}, os.getpid()
         if shard not in self._groups:
             self._groups[shard] = zarr.open_group(self.shard_dir(shard), mode="r")
         return self._groups[shard]
@@ -111,7 +112,14 @@ class Cache:
         shard, offset, length = self.episode(episode_index)
         if not 0 <= start <= stop <= length:
             raise IndexError(f"episode {episode_index}: frames [{start}, {stop}) outside [0, {length})")
-        return self.group(shard)[name][offset + start:offset + stop]
+        return self.array(shard, name)[offset + start:offset + stop]
+
+    def array(self, shard: int, name: str):
+        """The opened Zarr array `name` of a shard (opening costs ~1.5 ms, so handles are kept)."""
+        group = self.group(shard)  # also resets the handles after a fork
+        if (shard, name) not in self._arrays:
+            self._arrays[shard, name] = group[name]
+        return self._arrays[shard, name]
 
 
 def open_cache(root: Path, deep: bool = False) -> Cache:

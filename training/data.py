@@ -104,7 +104,6 @@ class WindowIndex:
         self.window_start = np.concatenate(starts)
         self.window_split = self.episodes["split"][self.window_episode]
         self.windows_per_episode = np.array([len(s) for s in starts], np.int64)
-        self._arrays: dict[tuple, object] = {}
         self._low_dim: dict[tuple, dict] = {}
 
     def windows(self, split: str) -> np.ndarray:
@@ -115,16 +114,9 @@ class WindowIndex:
         return np.flatnonzero((self.episodes["split"] == split) & (self.windows_per_episode > 0))
 
     def read(self, ep: int, name: str, start: int, stop: int) -> np.ndarray:
-        """Frames [start, stop) of array `name` of episode row `ep`: one cache read. Like Cache.frames, but
-        the opened Zarr arrays are kept (per process: DataLoader workers fork), which halves a small read."""
-        ci = int(self.episodes["cache"][ep])
-        shard, offset, length = self.caches[ci].episode(int(self.episodes["episode_index"][ep]))
-        if not 0 <= start <= stop <= length:
-            raise IndexError(f"episode row {ep}: frames [{start}, {stop}) outside [0, {length})")
-        key = (os.getpid(), ci, shard, name)
-        if key not in self._arrays:
-            self._arrays[key] = self.caches[ci].group(shard)[name]
-        return self._arrays[key][offset + start:offset + stop]
+        """Frames [start, stop) of array `name` of episode row `ep`: one cache read."""
+        cache = self.caches[int(self.episodes["cache"][ep])]
+        return cache.frames(int(self.episodes["episode_index"][ep]), name, start, stop)
 
     def low_dim(self, ep: int) -> dict[str, np.ndarray]:
         """The LOW_DIM arrays of a whole episode, read on first use in this process."""
