@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from cache_schemas import v1
+from cache_schemas.shard_reader import open_frame_array
 from cache_schemas.validate import CacheError, check_manifest, check_shard, check_table
 
 
@@ -115,10 +116,11 @@ class Cache:
         return self.array(shard, name)[offset + start:offset + stop]
 
     def array(self, shard: int, name: str):
-        """The opened Zarr array `name` of a shard (opening costs ~1.5 ms, so handles are kept)."""
+        """Array `name` of a shard, sliceable along frames: the direct v1 shard reader where the layout is
+        v1's, else Zarr. Handles are kept (opening costs ~1.5 ms) and reopened after a fork."""
         group = self.group(shard)  # also resets the handles after a fork
         if (shard, name) not in self._arrays:
-            self._arrays[shard, name] = group[name]
+            self._arrays[shard, name] = open_frame_array(self.shard_dir(shard) / name) or group[name]
         return self._arrays[shard, name]
 
 

@@ -303,3 +303,32 @@ def test_torchrun_ranks_write_disjoint_shards_identically(raw_suite, tiny_encode
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert tree_bytes(out) == tree_bytes(built)
+
+
+def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_encoders, tmp_path, monkeypatch):
+    import zarr
+
+    from cache_schemas.shard_reader import FrameArray, open_frame_array
+
+    monkeypatch.setattr(v1, "FRAMES_PER_FILE", 8)  # several Zarr shard files per array, partial last one
+    out = tmp_path / "c"
+    assert build(raw_suite, out, tiny_encoders, "--episodes-per-shard", "14").exit_code == 0
+    cache = open_cache(out)
+    for name in v1.FRAME_ARRAY_NAMES:
+        path = cache.shard_dir(0) / name
+        fast, slow = open_frame_array(path), zarr.open_array(path, mode="r")
+        assert isinstance(cache.array(0, name), FrameArray) and fast.shape == slow.shape
+        for a, b in [(0, 1), (3, 12), (7, 9), (0, slow.shape[0]), (slow.shape[0] - 2, slow.shape[0]), (5, 5)]:
+            np.testing.assert_array_equal(fast[a:b], slow[a:b])
+    path = cache.shard_dir(0) / "image_tokens" / "primary"
+    chunk = path / "c" / "1" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[100] ^= 0x01  # inside frame 8's bytes
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(CacheError, match="frame 8: crc32c mismatch"):
+        open_frame_array(path)[6:10]
+    np.testing.assert_array_equal(open_frame_array(path)[0:8], zarr.open_array(path, mode="r")[0:8])
+    (path / "c" / "2" / "0" / "0").unlink()
+    with pytest.raises(CacheError, match="data file missing"):
+        open_frame_array(path)[15:17]
+    assert open_frame_array(out / "text.zarr" / "text_embeds") is None  # not a frame array: Zarr reads it

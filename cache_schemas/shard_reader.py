@@ -1,0 +1,106 @@
+"""A direct reader for the frame arrays version 1 writes: frames [a, b) with one `pread` per Zarr shard file
+touched and each frame's crc32c verified, instead of Zarr's per-chunk machinery (measured here: ~2 ms per
+call plus ~0.5 ms per frame, several times the raw read of a ViT-B token frame).
+
+It reads exactly the layout `v1.array_layout` declares, as the Zarr v3 sharding spec defines it: inner chunks of
+one frame encoded `bytes` (little endian) + `crc32c`, the index (offset, length as uint64 per chunk) `bytes` +
+`crc32c` at the end of each shard file. `open_frame_array` checks an array's metadata against that layout and
+returns None for anything else, so the caller falls back to Zarr."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import google_crc32c
+import numpy as np
+
+from cache_schemas.validate import CacheError
+
+_CHUNK_CODECS = [{"name": "bytes", "configuration": {"endian": "little"}}, {"name": "crc32c"}]
+_MISSING = np.uint64(2**64 - 1)  # the sharding spec's offset/length of an absent chunk
+
+
+def _crc_ok(data: memoryview, stored: bytes) -> bool:
+    return google_crc32c.value(data) == int.from_bytes(stored, "little")
+
+
+class FrameArray:
+    """`array[a:b]` over the frame axis of one v1 frame array (read-only, one process: see `open_frame_array`)."""
+
+    def __init__(self, path: Path, meta: dict):
+        self.path = path
+        self.shape = tuple(meta["shape"])
+        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+        self.frames_per_file = meta["chunk_grid"]["configuration"]["chunk_shape"][0]
+        self.frame_shape = self.shape[1:]
+        self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
+        self._fds: dict[int, int] = {}
+        self._index: dict[int, np.ndarray] = {}
+
+    def __del__(self):
+        for fd in getattr(self, "_fds", {}).values():
+            os.close(fd)
+
+    def _file(self, n: int) -> tuple[int, np.ndarray]:
+        if n not in self._fds:
+            path = self.path / "c" / "/".join([str(n)] + ["0"] * len(self.frame_shape))
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:
+                raise CacheError(f"{path}: data file missing (would read back as zeros)") from None
+            frames = self.frames_per_file  # the index spans the whole shard shape, even for the last, partial file
+            size = frames * 16 + 4
+            raw = os.pread(fd, size, os.fstat(fd).st_size - size)
+            if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], raw[-4:]):
+                os.close(fd)
+                raise CacheError(f"{path}: shard index damaged (crc32c mismatch)")
+            self._fds[n], self._index[n] = fd, np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
+        return self._fds[n], self._index[n]
+
+    def __getitem__(self, key: slice) -> np.ndarray:
+        start, stop, step = key.indices(self.shape[0])
+        if step != 1:
+            raise IndexError("only contiguous frame ranges are read")
+        out = np.empty((max(0, stop - start), *self.frame_shape), self.dtype)
+        flat = out.reshape(len(out), self.frame_bytes // self.dtype.itemsize).view(np.uint8)
+        f = start
+        while f < stop:
+            n, first = divmod(f, self.frames_per_file)
+            count = min(stop - f, self.frames_per_file - first)
+            fd, index = self._file(n)
+            offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
+            if (offsets == _MISSING).any() or (lengths != self.frame_bytes + 4).any():
+                raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
+            span_start = int(offsets[0])
+            span = int(offsets[-1] + lengths[-1]) - span_start
+            if span != count * (self.frame_bytes + 4):  # not back to back: read chunk by chunk
+                bufs = [os.pread(fd, int(ln), int(o)) for o, ln in zip(offsets, lengths)]
+                buf = memoryview(b"".join(bufs))
+            else:
+                buf = memoryview(os.pread(fd, span, span_start))
+            step_bytes = self.frame_bytes + 4
+            for i in range(count):
+                chunk = buf[i * step_bytes:(i + 1) * step_bytes]
+                if not _crc_ok(chunk[:-4], chunk[-4:]):
+                    raise CacheError(f"{self.path}: frame {f + i}: crc32c mismatch (corrupt data)")
+                flat[f - start + i] = np.frombuffer(chunk[:-4], np.uint8)
+            f += count
+        return out
+
+
+def open_frame_array(path: Path) -> FrameArray | None:
+    """A FrameArray when `path` holds exactly the v1 sharded layout, else None (read it with Zarr)."""
+    try:
+        meta = json.loads((Path(path) / "zarr.json").read_text())
+        (codec,) = meta["codecs"]
+        cfg = codec["configuration"]
+        ok = (codec["name"] == "sharding_indexed" and cfg["chunk_shape"][0] == 1
+              and list(cfg["chunk_shape"][1:]) == meta["shape"][1:] and cfg["codecs"] == _CHUNK_CODECS
+              and cfg["index_codecs"] == _CHUNK_CODECS and cfg.get("index_location", "end") == "end"
+              and meta["chunk_key_encoding"] == {"name": "default", "configuration": {"separator": "/"}}
+              and meta["chunk_grid"]["configuration"]["chunk_shape"][1:] == meta["shape"][1:])
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+    return FrameArray(Path(path), meta) if ok else None
