@@ -167,7 +167,7 @@ def eval_(
     ))
 
 
-# ---- demo (issue 6): `demo-data`, `pretrain-encoder` -----------------------------------------------------
+# ---- demo (issue 6): `demo-data` ------------------------------------------------------------------------
 @app.command("demo-data")
 def demo_data(
     suite: str = typer.Option(..., help="LIBERO suite, e.g. libero_spatial."),
