@@ -87,7 +87,7 @@ def pretrain_encoder(
 # ---- network (issue 3): `params` -------------------------------------------------------------------------
 @app.command()
 def params(
-    preset: str = typer.Option("paper", help="Network preset: paper | tiny."),
+    preset: str = typer.Option("paper", help="Network preset: paper | small | tiny."),
     as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON."),
 ) -> None:
     """Parameters per module, trainable and frozen, beside the paper's 135.107M trainable / 399.084M total."""
@@ -107,7 +107,7 @@ def params(
 def train(
     cache: List[Path] = typer.Option(..., help="Cache directory (repeatable: caches of the same encoders pool)."),
     out: Path = typer.Option(..., help="Run directory: checkpoints/, metrics.jsonl, tensorboard/."),
-    preset: str = typer.Option("paper", help="Training preset: paper | paper-finetune | tiny (tests, smoke runs)."),
+    preset: str = typer.Option("paper", help="Training preset: paper | paper-finetune | demo (CPU demo) | tiny (tests, smoke runs)."),
     init: Optional[Path] = typer.Option(None, help="Checkpoint to fine-tune from (weights only)."),
     resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
     epochs: Optional[float] = typer.Option(None, help="Epochs over the train split (default: the preset's)."),
@@ -126,6 +126,8 @@ def train(
     log_every: Optional[int] = typer.Option(None, help="metrics.jsonl / TensorBoard every N steps."),
     device: Optional[str] = typer.Option(None, help="auto | cpu | cuda (torchrun: cuda:LOCAL_RANK)."),
     seed: Optional[int] = typer.Option(None),
+    context_steps: Optional[int] = typer.Option(None, help="C: observation steps per window (default 3)."),
+    horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default 7)."),
 ) -> None:
     """Stage two: train the policy from caches alone (torchrun for several GPUs or nodes)."""
     from training import TrainConfig, train as run_training
@@ -134,7 +136,7 @@ def train(
         preset, caches=cache, out=out, init=init, resume=resume or None, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, grad_accum=grad_accum, lr=lr, bf16=bf16, ema_decay=ema_decay,
         compile=compile or None, shuffle=shuffle, workers=workers, val_every=val_every, save_every=save_every,
-        keep=keep, log_every=log_every, device=device, seed=seed))
+        keep=keep, log_every=log_every, device=device, seed=seed, context_steps=context_steps, horizon=horizon))
 
 
 # ---- stage three (issue 5): `eval` -----------------------------------------------------------------------
