@@ -46,40 +46,45 @@ params:
 # Several GPUs: torchrun --nproc-per-node 8 -m cli train ... (paper fine-tune: 32 x 2 x 8 GPUs = 512).
 
 # ---- the embedded end-to-end demo (CPU, no downloads) -------------------------------------------------------
-# Scripted demonstrations of one libero_spatial task recorded in the simulator (init states 0 .. N-1), a small
-# image encoder pretrained as an MAE on their frames, stage one, stage two (`tiny` preset) and stage three on
-# init states never demonstrated. Real runs use the pretrained MAE ViT-B/16 and CLIP encoders instead.
+# Scripted demonstrations of one libero_spatial task recorded in the simulator (init states 0 .. N-1), once clean
+# and once with noise injection (noisy actions executed, clean expert labels), a small image encoder pretrained
+# as an MAE on their frames, stage one, stage two and stage three on init states never demonstrated.
+# Real runs use the pretrained MAE ViT-B/16 and CLIP encoders instead of these tiny ones.
 DEMO            ?= demo_out
 DEMO_SUITE      ?= libero_spatial
 DEMO_TASK       ?= 0
 DEMO_EPISODES   ?= 40
-DEMO_NOISE      ?= 0.0
-DEMO_MAE_STEPS  ?= 1500
+DEMO_NOISE      ?= 0.2
+DEMO_MAE_STEPS  ?= 1200
 DEMO_STEPS      ?= 3000
 DEMO_BATCH      ?= 32
 DEMO_EVAL_ENVS  ?= 2
+DEMO_SEEN       ?= 5
 DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
                   --text-encoder $(DEMO)/encoders/text
+DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+                  --num-envs $(DEMO_EVAL_ENVS) --video --resume
 
 demo:
-	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations ($(DEMO_SUITE) task $(DEMO_TASK), init states 0..$$(($(DEMO_EPISODES)-1)))"
+	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations, clean and with noise $(DEMO_NOISE) (init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
-	    --noise $(DEMO_NOISE) --out $(DEMO)/raw
-	@echo "== 2/6 tiny encoders: an MAE-pretrained 64-wide ViT on these frames + a tiny random CLIP text tower"
+	    --out $(DEMO)/raw_clean
+	$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
+	    --noise $(DEMO_NOISE) --seed 1 --out $(DEMO)/raw_noise
+	@echo "== 2/6 TINY encoders (not the paper's): a 64-wide ViT pretrained as an MAE on these frames, a random CLIP text tower"
 	$(WORLDDIT) tiny-encoders $(DEMO)/encoders
-	$(WORLDDIT) pretrain-encoder $(DEMO)/raw --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS)
+	$(WORLDDIT) pretrain-encoder $(DEMO)/raw_clean --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS)
 	@echo "== 3/6 stage one: cache"
-	$(WORLDDIT) cache $(DEMO)/raw --suite $(DEMO_SUITE) --out $(DEMO)/cache $(DEMO_ENC) --val-fraction 0.05 --overwrite
-	@echo "== 4/6 stage two: train (tiny preset)"
-	$(WORLDDIT) train --cache $(DEMO)/cache --out $(DEMO)/run --preset tiny --max-steps $(DEMO_STEPS) \
-	    --batch-size $(DEMO_BATCH) --save-every 1000 --val-every 500 --log-every 50
+	$(WORLDDIT) cache $(DEMO)/raw_clean --suite $(DEMO_SUITE) --out $(DEMO)/cache_clean $(DEMO_ENC) --val-fraction 0.05 --overwrite
+	$(WORLDDIT) cache $(DEMO)/raw_noise --suite $(DEMO_SUITE) --out $(DEMO)/cache_noise $(DEMO_ENC) --val-fraction 0.05 --overwrite
+	@echo "== 4/6 stage two: train"
+	$(WORLDDIT) train --cache $(DEMO)/cache_clean --cache $(DEMO)/cache_noise --out $(DEMO)/run --preset demo \
+	    --max-steps $(DEMO_STEPS) --batch-size $(DEMO_BATCH) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_EPISODES)..49"
-	$(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
-	    --first-init $(DEMO_EPISODES) --episodes-per-task $$((50-$(DEMO_EPISODES))) --num-envs $(DEMO_EVAL_ENVS) \
-	    --video --out $(DEMO)/eval_heldout
-	@echo "== 6/6 stage three: demonstrated init states 0..9"
-	$(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
-	    --first-init 0 --episodes-per-task 10 --num-envs $(DEMO_EVAL_ENVS) --out $(DEMO)/eval_seen
+	$(DEMO_EVAL) --first-init $(DEMO_EPISODES) --episodes-per-task $$((50-$(DEMO_EPISODES))) --out $(DEMO)/eval_heldout
+	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
+	$(DEMO_EVAL) --first-init 0 --episodes-per-task $(DEMO_SEEN) --out $(DEMO)/eval_seen
+	@echo "videos: $(DEMO)/eval_heldout/videos/"
 
 bench:
 	$(PYTHON) bench/cache_build.py

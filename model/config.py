@@ -61,13 +61,6 @@ class WorldDiTConfig:
                      resampler_heads=2, resampler_head_dim=16)
         return cls(**{**small, **overrides})
 
-    @classmethod
-    def small(cls, **overrides: Any) -> "WorldDiTConfig":
-        """The paper's token structure (K = 6 latents per camera) at CPU scale: the embedded demo's network."""
-        small = dict(token_dim=64, text_dim=32, hidden=128, depth=3, heads=4, num_latents=6, resampler_depth=2,
-                     resampler_heads=4, resampler_head_dim=32)
-        return cls(**{**small, **overrides})
-
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -81,4 +74,4 @@ class WorldDiTConfig:
 
 
 # name -> factory taking overrides, e.g. PRESETS["tiny"](token_dim=192)
-PRESETS = {"paper": WorldDiTConfig.paper, "small": WorldDiTConfig.small, "tiny": WorldDiTConfig.tiny}
+PRESETS = {"paper": WorldDiTConfig.paper, "tiny": WorldDiTConfig.tiny}

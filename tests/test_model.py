@@ -60,8 +60,6 @@ def test_config_presets_and_dict_round_trip():
     assert (paper.hidden, paper.depth, paper.heads, paper.num_registers, paper.num_latents) == (1024, 4, 16, 4, 6)
     assert (paper.context_steps, paper.horizon, paper.rgb_tokens, paper.context_tokens) == (3, 7, 128, 50)
     assert PRESETS["tiny"](token_dim=192).token_dim == 192
-    small = PRESETS["small"](token_dim=64)
-    assert (small.num_latents, small.context_tokens) == (6, paper.context_tokens)  # the paper's token layout
     assert WorldDiTConfig.from_dict(json.loads(json.dumps(CFG.to_dict()))) == CFG
     with pytest.raises(ValueError, match="unknown"):
         WorldDiTConfig.from_dict({**CFG.to_dict(), "bogus": 1})
