@@ -103,6 +103,10 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], files: dict
                                      "rgb_target/primary", "rgb_target/wrist")}
     low_dim = {name: [] for name in LOW_DIM}
     written, buffered = 0, 0
+    def write_block(start: int, count: int, chunk: dict[str, np.ndarray]) -> None:
+        for name, x in chunk.items():
+            arrays[name][start:start + count] = x[:count]
+
     with ThreadPoolExecutor(prep_threads) as prep_pool, ThreadPoolExecutor(1) as write_pool:
         last_write = None
 
@@ -113,9 +117,7 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], files: dict
                 buffers[n] = [chunk[n][upto:]]
             if last_write is not None:
                 last_write.result()
-            start = written
-            last_write = write_pool.submit(
-                lambda: [arrays[n].__setitem__(slice(start, start + upto), chunk[n][:upto]) for n in chunk])
+            last_write = write_pool.submit(write_block, written, upto, chunk)
             written, buffered = written + upto, buffered - upto
 
         batches = _segments(episodes, files, batch_size, low_dim)
