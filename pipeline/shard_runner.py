@@ -16,16 +16,10 @@ from pipeline.plan import EpisodePlan
 from pipeline.shard_writer import write_shard
 
 
-def _dims(image_identity: dict, record: dict) -> dict:
-    target = record["preprocessing"]["rgb_target"]
-    return {"T": image_identity["num_tokens"], "D": image_identity["token_dim"],
-            "R": len(target["patch_indices"]), "Q": target["patch_dim"]}
-
-
 def _write_all(cfg, out: Path, shards: dict[int, list[EpisodePlan]], encoder, record: dict, on_frames) -> None:
     files = {p: LiberoFile(p) for p in {ep.source for eps in shards.values() for ep in eps}}
     for shard, episodes in shards.items():
-        write_shard(out, shard, episodes, files, encoder, cfg.batch_size, _dims(encoder.identity, record), on_frames)
+        write_shard(out, shard, episodes, files, encoder, cfg.batch_size, v1.dims_from_manifest(record), on_frames)
 
 
 def _worker(cfg, out: Path, shards: dict, record: dict, threads: int, queue) -> None:
