@@ -14,6 +14,7 @@ import json
 import shutil
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders
 from training import TrainConfig, Trainer
 from training.loader import bytes_per_window, micro_batches
+from training.order import DataOrder
 
 BENCH_VIT = "vit_embed768_patch16_224"
 generate_default_cfgs({BENCH_VIT: {"num_classes": 0, "input_size": (3, 224, 224)}})
@@ -111,36 +113,78 @@ def flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def loader_rate(trainer: Trainer, mode: str, workers: int) -> tuple[float, float]:
+def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float, float]:
     """(windows/s, bytes/window) of one whole epoch of one mode's micro-batches, nothing else done; worker
     start-up (once per epoch) included."""
-    trainer.order.mode = mode
+    order = DataOrder(index, mode, batch_size=batch_size, grad_accum=1, seed=0, shuffle_episodes=4)
     start, n = time.perf_counter(), 0
-    for batch in micro_batches(trainer.order, 0, 0, workers):
+    for batch in micro_batches(order, 0, 0, workers):
         n += len(batch["actions"])
-    return n / (time.perf_counter() - start), bytes_per_window(trainer.index, mode)
+    return n / (time.perf_counter() - start), bytes_per_window(index, mode)
 
 
-def raw_read_rate(cache_dir: Path, repeats: int = 3) -> float:
-    """Bytes/s of plainly reading the shard files (page cache warm, as for the loader)."""
-    files = [p for p in (cache_dir / "shards").rglob("*") if p.is_file() and p.name != "zarr.json"]
-    buf = bytearray(max(p.stat().st_size for p in files))
-    total, start = 0, time.perf_counter()
-    for _ in range(repeats):
-        for p in files:
+def raw_read_rate(cache_dir: Path, readers: int, repeats: int = 3) -> float:
+    """Bytes/s of plainly reading the shard files (page cache warm, as for the loader) with `readers` threads
+    in parallel, one per loader worker, so that the loader is compared with reading at its own parallelism."""
+    files = [p for p in (cache_dir / "shards").rglob("*") if p.is_file() and p.name != "zarr.json"] * repeats
+    size = max(p.stat().st_size for p in files)
+
+    def read(part: list[Path]) -> int:
+        buf, total = bytearray(size), 0
+        for p in part:
             with open(p, "rb", buffering=0) as f:
                 total += f.readinto(buf)
+        return total
+
+    readers = max(1, readers)
+    start = time.perf_counter()
+    with ThreadPoolExecutor(readers) as pool:
+        total = sum(pool.map(read, [files[i::readers] for i in range(readers)]))
     return total / (time.perf_counter() - start)
+
+
+def training_rates(trainer: Trainer, raw: Path, args) -> dict:
+    """Samples/s from the cache and with online encoding, and what FLOP counts predict for their ratio."""
+    dtype = torch.bfloat16 if trainer.bf16 else torch.float32
+    online = OnlineBatches(trainer, raw, trainer.device, dtype)
+    feeds = {"cache": micro_batches(trainer.order, 0, 0, args.workers, trainer.device.type == "cuda"),
+             "online": online}
+    seconds = step_times(trainer, feeds, args.steps)
+    cache_sps, online_sps = args.batch_size / seconds["cache"], args.batch_size / seconds["online"]
+    batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
+    step_flops = flops(lambda: trainer.policy.compute_loss(batch)["loss"].backward())
+    trainer.optimizer.zero_grad(set_to_none=True)
+    images = torch.zeros(2 * trainer.cfg.context_steps * args.batch_size, 3, 224, 224, device=trainer.device)
+    encode_flops = flops(lambda: online.encoder.encode(images))
+    return {"cache_samples_per_s": round(cache_sps, 3), "online_samples_per_s": round(online_sps, 3),
+            "speedup": round(cache_sps / online_sps, 3),
+            "flop_speedup": round((step_flops + encode_flops) / step_flops, 3),
+            "train_gflop_per_sample": round(step_flops / args.batch_size / 1e9, 2),
+            "encode_gflop_per_sample": round(encode_flops / args.batch_size / 1e9, 2)}
+
+
+def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
+    """Loader-only windows/s of both modes against the raw read of the shard files at the same parallelism."""
+    raw_bps = raw_read_rate(cache_dir, args.workers)
+    out = {"raw_read_mb_per_s": round(raw_bps / 1e6, 1), "loader_workers": args.workers,
+           "loader_batch_size": args.loader_batch_size}
+    for mode in ("window", "episode"):
+        wps, bpw = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
+        out |= {f"{mode}_windows_per_s": round(wps, 1), f"{mode}_bytes_per_window": int(bpw),
+                f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3)}
+    return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--batch-size", type=int, default=2, help="training micro-batch (paper network)")
+    p.add_argument("--loader-batch-size", type=int, default=40, help="loader micro-batch (the paper's per GPU)")
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--length", type=int, default=60)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="auto")
+    p.add_argument("--part", choices=("all", "training", "loader"), default="all")
     args = p.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     try:
@@ -148,47 +192,30 @@ def main() -> None:
         cfg = TrainConfig.preset("paper", caches=[cache_dir], out=work / "run", batch_size=args.batch_size,
                                  grad_accum=1, workers=args.workers, device=args.device, shuffle_episodes=4)
         trainer = Trainer(cfg)
-        dtype = torch.bfloat16 if trainer.bf16 else torch.float32
-        online = OnlineBatches(trainer, work / "raw", trainer.device, dtype)
-        feeds = {"cache": micro_batches(trainer.order, 0, 0, args.workers, trainer.device.type == "cuda"),
-                 "online": online}
-        seconds = step_times(trainer, feeds, args.steps)
-        cache_sps, online_sps = args.batch_size / seconds["cache"], args.batch_size / seconds["online"]
-
-        batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
-        step_flops = flops(lambda: trainer.policy.compute_loss(batch)["loss"].backward())
-        trainer.optimizer.zero_grad(set_to_none=True)
-        c = cfg.context_steps
-        images = torch.zeros(2 * c * args.batch_size, 3, 224, 224, device=trainer.device)
-        encode_flops = flops(lambda: online.encoder.encode(images))
-
-        raw_bps = raw_read_rate(cache_dir)
-        loaders = {mode: loader_rate(trainer, mode, args.workers) for mode in ("window", "episode")}
+        result = {"device": str(trainer.device) + (f" ({torch.cuda.get_device_name()})"
+                                                   if trainer.device.type == "cuda" else ""),
+                  "bf16": trainer.bf16, "batch_size": args.batch_size, "steps": args.steps}
+        if args.part in ("all", "training"):
+            result |= training_rates(trainer, work / "raw", args)
+        if args.part in ("all", "loader"):
+            result |= loader_rates(trainer, cache_dir, args)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    device = str(trainer.device) + (f" ({torch.cuda.get_device_name()})" if trainer.device.type == "cuda" else "")
-    result = {
-        "device": device, "bf16": trainer.bf16, "batch_size": args.batch_size, "steps": args.steps,
-        "cache_samples_per_s": round(cache_sps, 3), "online_samples_per_s": round(online_sps, 3),
-        "speedup": round(cache_sps / online_sps, 3),
-        "flop_speedup": round((step_flops + encode_flops) / step_flops, 3),
-        "train_gflop_per_sample": round(step_flops / args.batch_size / 1e9, 2),
-        "encode_gflop_per_sample": round(encode_flops / args.batch_size / 1e9, 2),
-        "raw_read_mb_per_s": round(raw_bps / 1e6, 1), "loader_workers": args.workers,
-        **{f"{m}_{k}": v for m, (wps, bpw) in loaders.items() for k, v in (
-            ("windows_per_s", round(wps, 1)), ("bytes_per_window", int(bpw)),
-            ("mb_per_s", round(wps * bpw / 1e6, 1)), ("of_raw_read", round(wps * bpw / raw_bps, 3)))},
-    }
-    print(f"\ntraining throughput, paper network, {device}, batch {args.batch_size}, bf16 {trainer.bf16}")
-    rows = [("from the cache", f"{cache_sps:10.3f} samples/s"), ("online MAE encoding", f"{online_sps:10.3f} samples/s"),
-            ("speedup (measured)", f"{cache_sps / online_sps:10.3f} x"),
-            ("speedup (FLOP counts)", f"{result['flop_speedup']:10.3f} x"),
-            ("raw shard read", f"{raw_bps / 1e6:10.1f} MB/s")]
-    for m, (wps, bpw) in loaders.items():
-        rows += [(f"loader, {m} mode", f"{wps:10.1f} windows/s  {bpw / 1e6:6.3f} MB/window  "
-                                        f"{wps * bpw / 1e6:8.1f} MB/s = {wps * bpw / raw_bps:6.1%} of raw (goal 80%)")]
+    r = result
+    print(f"\ntraining throughput, paper network, {r['device']}, batch {args.batch_size}, bf16 {r['bf16']}")
+    rows = []
+    if "speedup" in r:
+        rows += [("from the cache", f"{r['cache_samples_per_s']:10.3f} samples/s"),
+                 ("online MAE encoding", f"{r['online_samples_per_s']:10.3f} samples/s"),
+                 ("speedup (measured)", f"{r['speedup']:10.3f} x"), ("speedup (FLOP counts)", f"{r['flop_speedup']:10.3f} x")]
+    if "raw_read_mb_per_s" in r:
+        rows += [(f"raw shard read, {args.workers} readers", f"{r['raw_read_mb_per_s']:10.1f} MB/s")]
+        for m in ("window", "episode"):
+            rows += [(f"loader, {m} mode", f"{r[f'{m}_windows_per_s']:10.1f} windows/s  "
+                      f"{r[f'{m}_bytes_per_window'] / 1e6:6.3f} MB/window  {r[f'{m}_mb_per_s']:8.1f} MB/s = "
+                      f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%)")]
     for k, v in rows:
-        print(f"  {k:<24} {v}")
+        print(f"  {k:<26} {v}")
     print("RESULT " + json.dumps(result))
 
 

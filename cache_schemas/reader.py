@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from cache_schemas import v1
-from cache_schemas.shard_reader import open_frame_array
+from cache_schemas.shard_reader import FrameArray, open_frame_array
 from cache_schemas.validate import CacheError, check_manifest, check_shard, check_table
 
 
@@ -46,6 +47,7 @@ class Cache:
         self._groups: dict[int, object] = {}
         self._arrays: dict[tuple[int, str], object] = {}
         self._pid = os.getpid()
+        self._lock = threading.Lock()  # the training loader reads from several threads
         problems = self.check_shards(deep=deep)
         if problems:
             raise CacheError(f"{self.root}: damaged or incomplete shards:\n  " + "\n  ".join(problems[:20]))
@@ -92,11 +94,12 @@ class Cache:
     def group(self, shard: int):
         import zarr
 
-        if os.getpid() != self._pid:  # forked into a DataLoader worker: open our own handles
-            self._groups, self._arrays, self._pid = {}, {}, os.getpid()
-        if shard not in self._groups:
-            self._groups[shard] = zarr.open_group(self.shard_dir(shard), mode="r")
-        return self._groups[shard]
+        if os.getpid() != self._pid:  # forked into another process: open our own handles
+            self._groups, self._arrays, self._pid, self._lock = {}, {}, os.getpid(), threading.Lock()
+        with self._lock:
+            if shard not in self._groups:
+                self._groups[shard] = zarr.open_group(self.shard_dir(shard), mode="r")
+            return self._groups[shard]
 
     def episode(self, episode_index: int) -> tuple[int, int, int]:
         """(shard, offset of its first frame in the shard, length)."""
@@ -108,20 +111,32 @@ class Cache:
     def _row_of(self) -> dict[int, int]:
         return {int(ep): row for row, ep in enumerate(self.episodes["episode_index"])}
 
-    def frames(self, episode_index: int, name: str, start: int, stop: int) -> np.ndarray:
-        """Frames [start, stop) of one episode from array `name` (one read call)."""
+    def frames(self, episode_index: int, name: str, start: int, stop: int, out: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Frames [start, stop) of one episode from array `name` (one read call); with `out` (a C-contiguous
+        array of the frames' shape and dtype, e.g. a slot of a batch), read into it without another copy."""
         shard, offset, length = self.episode(episode_index)
         if not 0 <= start <= stop <= length:
             raise IndexError(f"episode {episode_index}: frames [{start}, {stop}) outside [0, {length})")
-        return self.array(shard, name)[offset + start:offset + stop]
+        array = self.array(shard, name)
+        if isinstance(array, FrameArray):
+            if out is None:
+                return array[offset + start:offset + stop]
+            return array.read_into(offset + start, offset + stop, out)
+        frames = array[offset + start:offset + stop]  # Zarr
+        if out is None:
+            return frames
+        out[...] = frames
+        return out
 
     def array(self, shard: int, name: str):
         """Array `name` of a shard, sliceable along frames: the direct v1 shard reader where the layout is
         v1's, else Zarr. Handles are kept (opening costs ~1.5 ms) and reopened after a fork."""
         group = self.group(shard)  # also resets the handles after a fork
-        if (shard, name) not in self._arrays:
-            self._arrays[shard, name] = open_frame_array(self.shard_dir(shard) / name) or group[name]
-        return self._arrays[shard, name]
+        with self._lock:
+            if (shard, name) not in self._arrays:
+                self._arrays[shard, name] = open_frame_array(self.shard_dir(shard) / name) or group[name]
+            return self._arrays[shard, name]
 
 
 def open_cache(root: Path, deep: bool = False) -> Cache:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from pathlib import Path
 
 import google_crc32c
@@ -38,33 +39,48 @@ class FrameArray:
         self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
         self._fds: dict[int, int] = {}
         self._index: dict[int, np.ndarray] = {}
+        self._lock = threading.Lock()  # reads (pread) are thread-safe; opening a file once needs the lock
 
     def __del__(self):
         for fd in getattr(self, "_fds", {}).values():
             os.close(fd)
 
     def _file(self, n: int) -> tuple[int, np.ndarray]:
-        if n not in self._fds:
-            path = self.path / "c" / "/".join([str(n)] + ["0"] * len(self.frame_shape))
-            try:
-                fd = os.open(path, os.O_RDONLY)
-            except FileNotFoundError:
-                raise CacheError(f"{path}: data file missing (would read back as zeros)") from None
-            frames = self.frames_per_file  # the index spans the whole shard shape, even for the last, partial file
-            size = frames * 16 + 4
-            raw = os.pread(fd, size, os.fstat(fd).st_size - size)
-            if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], raw[-4:]):
-                os.close(fd)
-                raise CacheError(f"{path}: shard index damaged (crc32c mismatch)")
-            self._fds[n], self._index[n] = fd, np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
-        return self._fds[n], self._index[n]
+        with self._lock:
+            if n not in self._fds:
+                self._open(n)
+            return self._fds[n], self._index[n]
+
+    def _open(self, n: int) -> None:
+        path = self.path / "c" / "/".join([str(n)] + ["0"] * len(self.frame_shape))
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            raise CacheError(f"{path}: data file missing (would read back as zeros)") from None
+        frames = self.frames_per_file  # the index spans the whole shard shape, even for the last, partial file
+        size = frames * 16 + 4
+        raw = os.pread(fd, size, os.fstat(fd).st_size - size)
+        if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], raw[-4:]):
+            os.close(fd)
+            raise CacheError(f"{path}: shard index damaged (crc32c mismatch)")
+        self._fds[n], self._index[n] = fd, np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
 
     def __getitem__(self, key: slice) -> np.ndarray:
         start, stop, step = key.indices(self.shape[0])
         if step != 1:
             raise IndexError("only contiguous frame ranges are read")
-        out = np.empty((max(0, stop - start), *self.frame_shape), self.dtype)
+        return self.read_into(start, stop, np.empty((max(0, stop - start), *self.frame_shape), self.dtype))
+
+    def read_into(self, start: int, stop: int, out: np.ndarray) -> np.ndarray:
+        """Frames [start, stop) into `out`, a C-contiguous (stop - start, *frame_shape) array of this dtype.
+        The kernel scatters each chunk straight into its frame of `out` and its crc32c aside (`preadv`), so
+        the bytes are copied once, as a plain file read copies them."""
+        if out.shape != (stop - start, *self.frame_shape) or out.dtype != self.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"{self.path}: out is {out.dtype}{out.shape}, frames [{start}, {stop}) need "
+                             f"a C-contiguous {self.dtype}{(stop - start, *self.frame_shape)}")
         flat = out.reshape(len(out), self.frame_bytes // self.dtype.itemsize).view(np.uint8)
+        crcs = np.empty(len(out), "<u4")
+        crc_bytes = crcs.view(np.uint8).reshape(-1, 4)
         f = start
         while f < stop:
             n, first = divmod(f, self.frames_per_file)
@@ -73,21 +89,22 @@ class FrameArray:
             offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
             if (offsets == _MISSING).any() or (lengths != self.frame_bytes + 4).any():
                 raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
-            span_start = int(offsets[0])
-            span = int(offsets[-1] + lengths[-1]) - span_start
-            if span != count * (self.frame_bytes + 4):  # not back to back: read chunk by chunk
-                bufs = [os.pread(fd, int(ln), int(o)) for o, ln in zip(offsets, lengths)]
-                buf = memoryview(b"".join(bufs))
+            rows = range(f - start, f - start + count)
+            if (np.diff(offsets.astype(np.int64)) == self.frame_bytes + 4).all():  # back to back: one call
+                self._preadv(fd, [b for i in rows for b in (flat[i], crc_bytes[i])], int(offsets[0]))
             else:
-                buf = memoryview(os.pread(fd, span, span_start))
-            step_bytes = self.frame_bytes + 4
-            for i in range(count):
-                chunk = buf[i * step_bytes:(i + 1) * step_bytes]
-                if not _crc_ok(chunk[:-4], chunk[-4:]):
-                    raise CacheError(f"{self.path}: frame {f + i}: crc32c mismatch (corrupt data)")
-                flat[f - start + i] = np.frombuffer(chunk[:-4], np.uint8)
+                for i, offset in zip(rows, offsets):
+                    self._preadv(fd, [flat[i], crc_bytes[i]], int(offset))
             f += count
+        for i in range(len(out)):
+            if google_crc32c.value(flat[i]) != int(crcs[i]):
+                raise CacheError(f"{self.path}: frame {start + i}: crc32c mismatch (corrupt data)")
         return out
+
+    def _preadv(self, fd: int, buffers: list, offset: int) -> None:
+        want = sum(len(b) for b in buffers)
+        if os.preadv(fd, buffers, offset) != want:
+            raise CacheError(f"{self.path}: short read at byte {offset} (truncated data file)")
 
 
 def open_frame_array(path: Path) -> FrameArray | None:
@@ -100,7 +117,8 @@ def open_frame_array(path: Path) -> FrameArray | None:
               and list(cfg["chunk_shape"][1:]) == meta["shape"][1:] and cfg["codecs"] == _CHUNK_CODECS
               and cfg["index_codecs"] == _CHUNK_CODECS and cfg.get("index_location", "end") == "end"
               and meta["chunk_key_encoding"] == {"name": "default", "configuration": {"separator": "/"}}
-              and meta["chunk_grid"]["configuration"]["chunk_shape"][1:] == meta["shape"][1:])
+              and meta["chunk_grid"]["configuration"]["chunk_shape"][1:] == meta["shape"][1:]
+              and 2 * meta["chunk_grid"]["configuration"]["chunk_shape"][0] <= os.sysconf("SC_IOV_MAX"))
     except (OSError, KeyError, ValueError, TypeError):
         return None
     return FrameArray(Path(path), meta) if ok else None

@@ -13,7 +13,7 @@ import numpy as np
 
 from simulator.protocol import GRIPPER_CLOSE, GRIPPER_OPEN
 
-GAIN = 10.0  # a[:3] = clip(GAIN * (target - eef), -1, 1); OSC_POSE maps 1 to 5 cm per step
+GAIN = 10.0  # a[:3] = clip(GAIN * (target - eef), -max_speed, max_speed); OSC_POSE maps 1 to 5 cm per step
 PHASES = ("hover", "descend", "close", "lift", "carry", "lower", "release")
 
 
@@ -28,6 +28,9 @@ class GraspPlan:
     close_steps: int = 15
     tolerance: float = 0.01  # m; a reaching phase ends within this distance of its target
     max_phase_steps: int = 60  # a reaching phase that has not converged by then moves on anyway
+    # Half the controller's range (2.5 cm per step): with 3 actions executed per replan, a policy imitating a
+    # full-speed expert commits to 15 cm of motion between observations, and was seen to overshoot.
+    max_speed: float = 0.5
 
 
 class PickPlaceExpert:
@@ -68,7 +71,7 @@ class PickPlaceExpert:
         else:  # release
             goal, gripper = eef, GRIPPER_OPEN
         action = np.zeros(7)
-        action[:3] = np.clip(GAIN * (goal - eef), -1.0, 1.0)
+        action[:3] = np.clip(GAIN * (goal - eef), -p.max_speed, p.max_speed)
         action[6] = gripper
         # Lowering ends on height alone: the plate's contact leaves a small horizontal error the arm can't close.
         error = goal - eef

@@ -320,6 +320,11 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
         assert isinstance(cache.array(0, name), FrameArray) and fast.shape == slow.shape
         for a, b in [(0, 1), (3, 12), (7, 9), (0, slow.shape[0]), (slow.shape[0] - 2, slow.shape[0]), (5, 5)]:
             np.testing.assert_array_equal(fast[a:b], slow[a:b])
+            into = np.full_like(slow[a:b], 7)
+            assert fast.read_into(a, b, into) is into
+            np.testing.assert_array_equal(into, slow[a:b])
+    with pytest.raises(ValueError, match="C-contiguous"):
+        fast.read_into(0, 2, np.empty((2, *fast.frame_shape), fast.dtype)[:, ::-1])
     path = cache.shard_dir(0) / "image_tokens" / "primary"
     chunk = path / "c" / "1" / "0" / "0"
     data = bytearray(chunk.read_bytes())

@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -22,8 +23,8 @@ from pipeline.build import CacheConfig, build_cache
 from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
-from training.data import EpisodeDataset, Geometry, WindowDataset, WindowIndex, buffered_sample, pooled_stats
-from training.loader import bytes_per_window, micro_batches
+from training.data import Geometry, WindowBatches, WindowIndex, cut_windows, pooled_stats, read_episode
+from training.loader import bytes_per_window, micro_batches, ordered_map
 from training.order import DataOrder
 
 LENGTHS = [[16, 18, 14, 20], [15, 17, 19]]
@@ -81,7 +82,8 @@ def test_sample_follows_the_batch_contract(cache_dir):
     w = 5
     ep, u = int(index.window_episode[w]), int(index.window_start[w])
     e, i = int(index.episodes["episode_index"][ep]), u + 2
-    s = WindowDataset(index)[w]
+    batches = WindowBatches(index)
+    s = {k: v[1] for k, v in batches.fill([0, w]).items()}  # window w in slot 1 of a batch
     d = cache.token_dim
     assert s["primary_tokens"].shape == s["wrist_tokens"].shape == (3, 197, d)
     assert s["state_ee"].shape == (3, 6) and s["state_gripper"].shape == (3, 2)
@@ -93,7 +95,7 @@ def test_sample_follows_the_batch_contract(cache_dir):
     task = cache.episodes["task_index"][cache.episodes["episode_index"] == e][0]
     np.testing.assert_array_equal(s["text_embeds"], cache.text_embeds[task])
     # the episode buffer cuts the very same window
-    b = buffered_sample(index, ep, u, EpisodeDataset(index)[ep])
+    b = {k: v[0] for k, v in cut_windows(batches, [w], {ep: read_episode(index, ep)}).items()}
     assert all(torch.equal(s[k], b[k]) for k in s)
 
 
@@ -114,10 +116,32 @@ def test_data_order_is_pure_disjoint_and_skips_ahead(cache_dir):
         tail = [b["actions"] for b in micro_batches(order, 0, 3)]
         assert len(full) == order.steps_per_epoch * order.grad_accum
         assert all(torch.equal(a, b) for a, b in zip(full[3:], tail, strict=True))
-    # DataLoader workers change nothing
-    assert all(torch.equal(a["actions"], b["actions"])
-               for a, b in zip(micro_batches(one, 0, 0), micro_batches(one, 0, 0, workers=2), strict=True))
+    # loader threads change nothing, in either mode
+    for order in (one, episodic[0]):
+        assert all(torch.equal(a[k], b[k]) for a, b in zip(micro_batches(order, 0, 0),
+                                                             micro_batches(order, 0, 0, workers=2), strict=True)
+                   for k in a)
     assert bytes_per_window(index, "episode") < bytes_per_window(index, "window")
+
+
+def test_ordered_map_keeps_order_and_raises_at_the_failing_item():
+    second_done = threading.Event()
+
+    def square(x):
+        if x == 0:  # the first item finishes last
+            assert second_done.wait(timeout=10)
+        if x == 1:
+            second_done.set()
+        if x == 5:
+            raise KeyError("item 5")
+        return x * x
+
+    assert list(ordered_map(square, range(5), threads=2, ahead=4)) == [0, 1, 4, 9, 16]
+    results = ordered_map(square, range(8), threads=2, ahead=3)
+    assert [next(results) for _ in range(5)] == [0, 1, 4, 9, 16]
+    with pytest.raises(KeyError, match="item 5"):
+        next(results)
+    assert list(ordered_map(square, [3, 2], threads=0, ahead=0)) == [9, 4]
 
 
 def test_pooled_stats_are_count_weighted():

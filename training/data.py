@@ -4,10 +4,11 @@ a_i .. a_{i+H-1}, RGB targets at i+H. Windows are derived from episode lengths, 
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -113,10 +114,10 @@ class WindowIndex:
     def episodes_of(self, split: str) -> np.ndarray:
         return np.flatnonzero((self.episodes["split"] == split) & (self.windows_per_episode > 0))
 
-    def read(self, ep: int, name: str, start: int, stop: int) -> np.ndarray:
-        """Frames [start, stop) of array `name` of episode row `ep`: one cache read."""
+    def read(self, ep: int, name: str, start: int, stop: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Frames [start, stop) of array `name` of episode row `ep`: one cache read (into `out` if given)."""
         cache = self.caches[int(self.episodes["cache"][ep])]
-        return cache.frames(int(self.episodes["episode_index"][ep]), name, start, stop)
+        return cache.frames(int(self.episodes["episode_index"][ep]), name, start, stop, out=out)
 
     def low_dim(self, ep: int) -> dict[str, np.ndarray]:
         """The LOW_DIM arrays of a whole episode, read on first use in this process."""
@@ -129,57 +130,95 @@ class WindowIndex:
     def text_embeds(self, ep: int) -> np.ndarray:
         return self.caches[self.episodes["cache"][ep]].text_embeds[self.episodes["task_index"][ep]]
 
-    def frame_bytes(self) -> dict[str, int]:
-        """Bytes per frame of each array a window reads."""
+    def frame_fields(self) -> dict[str, tuple[tuple, torch.dtype]]:
+        """(shape, dtype) of one frame of each array a window reads."""
         specs, dims = {s.name: s for s in v1.FRAME_ARRAYS}, {**self.caches[0].dims, "F": 1}
-        return {a: int(np.prod(v1.concrete_shape(specs[a], dims))) * np.dtype(specs[a].dtype).itemsize
+        return {a: (v1.concrete_shape(specs[a], dims)[1:], getattr(torch, specs[a].dtype))
                 for a, *_ in self.geometry.reads()}
 
+    def frame_bytes(self) -> dict[str, int]:
+        """Bytes per frame of each array a window reads."""
+        return {a: math.prod(shape) * dtype.itemsize for a, (shape, dtype) in self.frame_fields().items()}
 
-def window_sample(index: WindowIndex, ep: int, u: int, frames: Callable[[str, int, int], np.ndarray]
-                  ) -> dict[str, torch.Tensor]:
-    """One window as batch-contract tensors; `frames(array, start, stop)` supplies the episode's frames
-    (a cache read per array in window mode, a slice of the buffered episode in episode mode)."""
-    out = {key: torch.from_numpy(np.ascontiguousarray(frames(a, u + o, u + o + n)))
-           for a, key, o, n in index.geometry.reads()}
-    out["rgb_target"] = torch.cat([out.pop("rgb_primary")[0], out.pop("rgb_wrist")[0]])
-    out["text_embeds"] = torch.from_numpy(index.text_embeds(ep))
+
+# The RGB target of a window is both cameras' patches, primary first: Geometry.reads() key -> half of it.
+TARGET_HALVES = {"rgb_primary": 0, "rgb_wrist": 1}
+
+
+class WindowBatches:
+    """Micro-batches in the batch contract, allocated whole (pinned for CUDA) and filled in place: the cache
+    reader writes each window's frames straight into its slot, so there are no per-sample tensors and no
+    collate. One slice read per image-token and RGB-target array per window; the LOW_DIM arrays come from
+    the per-episode memo."""
+
+    def __init__(self, index: WindowIndex):
+        self.index, self.frame = index, index.frame_fields()
+        text = index.caches[0].text_embeds
+        self.text = (text.shape[1:], torch.from_numpy(text[:0]).dtype)
+
+    def sample_fields(self) -> dict[str, tuple[tuple, torch.dtype]]:
+        """Batch key -> (shape of one sample, dtype)."""
+        fields = {}
+        for a, key, _, n in self.index.geometry.reads():
+            shape, dtype = self.frame[a]
+            if key in TARGET_HALVES:
+                fields["rgb_target"] = ((2 * shape[0], *shape[1:]), dtype)
+            else:
+                fields[key] = ((n, *shape), dtype)
+        return fields | {"text_embeds": self.text}
+
+    def empty(self, n: int, pin: bool = False) -> dict[str, torch.Tensor]:
+        return {k: torch.empty((n, *shape), dtype=dtype, pin_memory=pin)
+                for k, (shape, dtype) in self.sample_fields().items()}
+
+    def slots(self, batch: dict[str, torch.Tensor], j: int) -> dict[str, torch.Tensor]:
+        """Geometry.reads() key -> where window j of `batch` keeps those frames (a view)."""
+        out = {}
+        for _, key, _, _ in self.index.geometry.reads():
+            if key in TARGET_HALVES:
+                r, h = batch["rgb_target"].shape[1] // 2, TARGET_HALVES[key]
+                out[key] = batch["rgb_target"][j, h * r:(h + 1) * r].unsqueeze(0)
+            else:
+                out[key] = batch[key][j]
+        return out
+
+    def fill(self, windows: Sequence[int], pin: bool = False) -> dict[str, torch.Tensor]:
+        """The micro-batch of window ids `windows`, read from the cache."""
+        batch = self.empty(len(windows), pin)
+        for j, w in enumerate(windows):
+            ep, u = int(self.index.window_episode[w]), int(self.index.window_start[w])
+            low, slots = self.index.low_dim(ep), self.slots(batch, j)
+            for a, key, o, n in self.index.geometry.reads():
+                if a in low:
+                    np.copyto(slots[key].numpy(), low[a][u + o:u + o + n])
+                else:
+                    self.index.read(ep, a, u + o, u + o + n, out=slots[key].numpy())
+            batch["text_embeds"][j] = torch.from_numpy(self.index.text_embeds(ep))
+        return batch
+
+
+def read_episode(index: WindowIndex, ep: int) -> dict[str, torch.Tensor]:
+    """The frames all windows of episode row `ep` need, one read per array (each frame read once): array ->
+    frames from its offset in Geometry.reads() on, so window u's frames of every array start at u."""
+    n, out, fields = int(index.windows_per_episode[ep]), {}, index.frame_fields()
+    for a, (lo, hi) in index.geometry.ranges(0, n).items():
+        shape, dtype = fields[a]
+        out[a] = torch.empty((hi - lo, *shape), dtype=dtype)
+        index.read(ep, a, lo, hi, out=out[a].numpy())
     return out
 
 
-class WindowDataset(torch.utils.data.Dataset):
-    """Map-style: window id -> one sample, one slice read per image-token and RGB-target array (LOW_DIM
-    arrays come from the per-episode memo)."""
-
-    def __init__(self, index: WindowIndex):
-        self.index = index
-
-    def __len__(self) -> int:
-        return len(self.index.window_start)
-
-    def __getitem__(self, w: int) -> dict[str, torch.Tensor]:
-        ep, u = int(self.index.window_episode[w]), int(self.index.window_start[w])
-        low = self.index.low_dim(ep)
-        return window_sample(self.index, ep, u,
-                             lambda a, lo, hi: low[a][lo:hi] if a in low else self.index.read(ep, a, lo, hi))
-
-
-class EpisodeDataset(torch.utils.data.Dataset):
-    """Map-style: episode row -> the frames all its windows need, one read per array (each frame read once)."""
-
-    def __init__(self, index: WindowIndex):
-        self.index = index
-
-    def __len__(self) -> int:
-        return len(self.index.episodes["length"])
-
-    def __getitem__(self, ep: int) -> dict[str, torch.Tensor]:
-        n = int(self.index.windows_per_episode[ep])
-        return {a: torch.from_numpy(self.index.read(ep, a, lo, hi))
-                for a, (lo, hi) in self.index.geometry.ranges(0, n).items()}
-
-
-def buffered_sample(index: WindowIndex, ep: int, u: int, episode: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A window cut from a buffered episode (EpisodeDataset item): ranges start at each array's offset."""
-    first = index.geometry.ranges(0, 1)
-    return window_sample(index, ep, u, lambda a, lo, hi: episode[a][lo - first[a][0]:hi - first[a][0]].numpy())
+def cut_windows(batches: WindowBatches, windows: Sequence[int], episodes: dict[int, dict[str, torch.Tensor]],
+                pin: bool = False) -> dict[str, torch.Tensor]:
+    """A micro-batch of windows cut from buffered episodes (`read_episode` items): one copy per array and
+    window, straight into the (pinned) batch."""
+    index = batches.index
+    batch = batches.empty(len(windows), pin)
+    for j, w in enumerate(windows):
+        ep, u = int(index.window_episode[w]), int(index.window_start[w])
+        frames, slots = episodes[ep], batches.slots(batch, j)
+        for a, key, _, n in index.geometry.reads():
+            # numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)
+            np.copyto(slots[key].numpy(), frames[a][u:u + n].numpy())
+        batch["text_embeds"][j] = torch.from_numpy(index.text_embeds(ep))
+    return batch

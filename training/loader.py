@@ -1,37 +1,65 @@
 """Micro-batch iterators over a DataOrder, from any position of an epoch.
 
-window mode: a DataLoader over WindowDataset, one slice read per image-token / RGB-target array per window (a
-  context frame is read again by each of the C windows that hold it).
-episode mode: a DataLoader over EpisodeDataset loads whole episodes in workers (each frame read once per pass);
-  a thread of the main process cuts the windows of a buffer of episodes in the shuffled order."""
+Loading is reads and copies, both of which release the GIL (`os.preadv`, torch copies), so it runs in
+threads of the training process: no worker processes, no shared-memory hand-over, no pickling. Every batch
+is allocated whole (pinned for CUDA) and filled in place.
+
+window mode: `workers` threads fill whole micro-batches; each window's frames are read by the kernel straight
+  into its slot (one slice read per image-token / RGB-target array per window; a context frame is read again
+  by each of the C windows that hold it).
+episode mode: threads read whole episodes, one buffer of `shuffle_episodes` ahead (each frame read once per
+  pass), and other threads cut the windows of the buffered episodes in the shuffled order, one copy per
+  window and array."""
 
 from __future__ import annotations
 
-import queue
-import threading
-from typing import Iterator
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+from typing import Callable, Iterable, Iterator
 
 import torch
-from torch.utils.data import DataLoader
 
-from training.data import LOW_DIM, EpisodeDataset, WindowDataset, WindowIndex, buffered_sample
+from training.data import LOW_DIM, WindowBatches, WindowIndex, cut_windows, read_episode
 from training.order import DataOrder
 
 Batch = dict[str, torch.Tensor]
 
 
-def _loader(dataset, sampler, batch_size, workers: int, pin: bool) -> DataLoader:
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin,
-                      prefetch_factor=4 if workers else None, persistent_workers=False)
+def ordered_map(fn: Callable, items: Iterable, threads: int, ahead: int) -> Iterator:
+    """`fn` over `items` in `threads` threads, at most `ahead` calls in flight, results in item order (with
+    threads=0, in the caller). An exception in `fn` is raised at its item."""
+    if threads == 0:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="loader") as pool:
+        pending: deque = deque()
+        try:
+            for item in items:
+                pending.append(pool.submit(fn, item))
+                if len(pending) >= max(1, ahead):
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:  # the consumer stopped early: drop what has not started
+            for future in pending:
+                future.cancel()
+
+
+def _chunks(windows, size: int) -> list:
+    """Consecutive batches of `size` windows (the last one shorter if the length is not a multiple)."""
+    return [windows[i:i + size] for i in range(0, len(windows), size)]
 
 
 def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pin: bool = False
                   ) -> Iterator[Batch]:
     """This rank's micro-batches of `epoch`, beginning with micro-batch number `start` of the epoch."""
     first = start * order.batch_size
+    batches = WindowBatches(order.index)
     if order.mode == "window":
         stream = order.window_stream(epoch)[first:]
-        yield from _loader(WindowDataset(order.index), stream.tolist(), order.batch_size, workers, pin)
+        yield from ordered_map(partial(batches.fill, pin=pin), _chunks(stream, order.batch_size), workers,
+                               2 * workers)
         return
     groups = []
     for eps, windows in order.episode_groups(epoch):
@@ -40,60 +68,25 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
             continue
         groups.append((eps, windows[first:]))
         first = 0
-    yield from in_background(_episode_batches(order.index, groups, order.batch_size, workers, pin))
+    cuts = _episode_cuts(order.index, groups, order.batch_size, workers, order.shuffle_episodes)
+    yield from ordered_map(lambda job: cut_windows(batches, *job, pin=pin), cuts, workers, 2 * workers)
 
 
-def _episode_batches(index: WindowIndex, groups, batch_size: int, workers: int, pin: bool) -> Iterator[Batch]:
-    episodes = iter(_loader(EpisodeDataset(index), [int(e) for eps, _ in groups for e in eps], None, workers, False))
-    pending: list[Batch] = []
+def _episode_cuts(index: WindowIndex, groups, batch_size: int, workers: int, buffer: int) -> Iterator:
+    """(windows of one micro-batch, the buffered episodes they are cut from), in consumption order."""
+    order = [int(e) for eps, _ in groups for e in eps]
+    episodes = ordered_map(partial(read_episode, index), order, workers, buffer)  # one buffer ahead
+    pending: list[int] = []
+    buffers: dict[int, Batch] = {}
     for eps, windows in groups:
-        buffer = {int(e): next(episodes) for e in eps}
+        # a micro-batch may span two buffers: the previous one is kept until its last window is cut
+        buffers = {e: buffers[e] for e in {int(index.window_episode[w]) for w in pending}} | {
+            int(e): next(episodes) for e in eps}
         for w in windows:
-            ep = int(index.window_episode[w])
-            pending.append(buffered_sample(index, ep, int(index.window_start[w]), buffer[ep]))  # views
+            pending.append(int(w))
             if len(pending) == batch_size:
-                yield _stack(pending, pin)
+                yield pending, buffers
                 pending = []
-
-
-def _stack(samples: list[Batch], pin: bool) -> Batch:
-    """default_collate with one copy: straight into (pinned) batch memory."""
-    out = {}
-    for k, first in samples[0].items():
-        dest = torch.empty((len(samples), *first.shape), dtype=first.dtype, pin_memory=pin)
-        out[k] = torch.stack([s[k] for s in samples], out=dest)
-    return out
-
-
-def in_background(batches: Iterator[Batch], depth: int = 4) -> Iterator[Batch]:
-    """Runs an iterator in a thread, `depth` items ahead: episode mode cuts and copies its windows there
-    (torch copies release the GIL) while the training step runs."""
-    items: queue.Queue = queue.Queue(depth)
-    stop, end = threading.Event(), object()
-
-    def produce() -> None:
-        try:
-            for item in batches:
-                while not stop.is_set():
-                    try:
-                        items.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            items.put(end)
-        except BaseException as e:  # re-raised in the consumer
-            items.put(e)
-
-    threading.Thread(target=produce, daemon=True, name="episode-batches").start()
-    try:
-        while (item := items.get()) is not end:
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
 
 
 def eval_batches(index: WindowIndex, batch_size: int, max_batches, workers: int = 0, pin: bool = False
@@ -102,7 +95,8 @@ def eval_batches(index: WindowIndex, batch_size: int, max_batches, workers: int 
     windows = index.windows("val")
     if max_batches is not None:
         windows = windows[:max_batches * batch_size]
-    return iter(_loader(WindowDataset(index), windows.tolist(), batch_size, workers, pin))
+    return ordered_map(partial(WindowBatches(index).fill, pin=pin), _chunks(windows, batch_size), workers,
+                       2 * workers)
 
 
 def bytes_per_window(index: WindowIndex, mode: str) -> float:
