@@ -119,7 +119,7 @@ def train(
     ema_decay: Optional[float] = typer.Option(None, help="Keep an EMA of the weights (saved as CKPT/ema)."),
     compile: bool = typer.Option(False, "--compile", help="torch.compile the network."),
     shuffle: Optional[str] = typer.Option(None, help="window (global permutation) | episode (episode buffer)."),
-    workers: Optional[int] = typer.Option(None, help="DataLoader worker processes per rank."),
+    workers: Optional[int] = typer.Option(None, help="Loader threads per rank (reading and cutting batches)."),
     val_every: Optional[int] = typer.Option(None, help="Validation loss every N steps."),
     save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps."),
     keep: Optional[int] = typer.Option(None, help="Keep the last K checkpoints."),

@@ -45,7 +45,7 @@ class TrainConfig:
     # data
     shuffle: str = "window"               # window: global permutation; episode: episode-local buffer
     shuffle_episodes: int = 16            # episodes per buffer in episode mode
-    workers: int = 4
+    workers: int = 4                      # loader threads per rank
     val_batches: Optional[int] = 50       # None: the whole val split
     # bookkeeping
     log_every: int = 10
