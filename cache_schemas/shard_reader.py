@@ -14,7 +14,7 @@ import os
 import threading
 from pathlib import Path
 
-import google_crc32c
+import crc32c
 import numpy as np
 
 from cache_schemas.validate import CacheError
@@ -23,8 +23,9 @@ _CHUNK_CODECS = [{"name": "bytes", "configuration": {"endian": "little"}}, {"nam
 _MISSING = np.uint64(2**64 - 1)  # the sharding spec's offset/length of an absent chunk
 
 
-def _crc_ok(data: memoryview, stored: bytes) -> bool:
-    return google_crc32c.value(data) == int.from_bytes(stored, "little")
+def _crc_ok(data, stored: bytes) -> bool:
+    # the `crc32c` package, not zarr's google-crc32c: it releases the GIL, so loader threads check in parallel
+    return crc32c.crc32c(data) == int.from_bytes(stored, "little")
 
 
 class FrameArray:
@@ -37,21 +38,22 @@ class FrameArray:
         self.frames_per_file = meta["chunk_grid"]["configuration"]["chunk_shape"][0]
         self.frame_shape = self.shape[1:]
         self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
-        self._fds: dict[int, int] = {}
-        self._index: dict[int, np.ndarray] = {}
+        self._files: dict[int, tuple[int, int | None, np.ndarray]] = {}  # file -> (fd, base offset, index)
         self._lock = threading.Lock()  # reads (pread) are thread-safe; opening a file once needs the lock
 
     def __del__(self):
-        for fd in getattr(self, "_fds", {}).values():
+        for fd, _, _ in getattr(self, "_files", {}).values():
             os.close(fd)
 
-    def _file(self, n: int) -> tuple[int, np.ndarray]:
+    def _file(self, n: int) -> tuple[int, int | None, np.ndarray]:
+        """(fd, base, index) of shard file n; base is the offset of its frame 0 when all its frames are
+        present, of the right size and back to back (as v1 writes them), else None."""
         with self._lock:
-            if n not in self._fds:
-                self._open(n)
-            return self._fds[n], self._index[n]
+            if n not in self._files:
+                self._files[n] = self._open(n)
+            return self._files[n]
 
-    def _open(self, n: int) -> None:
+    def _open(self, n: int) -> tuple[int, int | None, np.ndarray]:
         path = self.path / "c" / "/".join([str(n)] + ["0"] * len(self.frame_shape))
         try:
             fd = os.open(path, os.O_RDONLY)
@@ -63,7 +65,11 @@ class FrameArray:
         if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], raw[-4:]):
             os.close(fd)
             raise CacheError(f"{path}: shard index damaged (crc32c mismatch)")
-        self._fds[n], self._index[n] = fd, np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
+        index = np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
+        present = index[:min(frames, self.shape[0] - n * frames)]  # the last file's tail holds no frames
+        regular = ((present[:, 0] != _MISSING).all() and (present[:, 1] == self.frame_bytes + 4).all()
+                   and (np.diff(present[:, 0].astype(np.int64)) == self.frame_bytes + 4).all())
+        return fd, int(present[0, 0]) if regular and len(present) else None, index
 
     def __getitem__(self, key: slice) -> np.ndarray:
         start, stop, step = key.indices(self.shape[0])
@@ -81,23 +87,23 @@ class FrameArray:
         flat = out.reshape(len(out), self.frame_bytes // self.dtype.itemsize).view(np.uint8)
         crcs = np.empty(len(out), "<u4")
         crc_bytes = crcs.view(np.uint8).reshape(-1, 4)
-        f = start
+        step, f = self.frame_bytes + 4, start
         while f < stop:
             n, first = divmod(f, self.frames_per_file)
             count = min(stop - f, self.frames_per_file - first)
-            fd, index = self._file(n)
-            offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
-            if (offsets == _MISSING).any() or (lengths != self.frame_bytes + 4).any():
-                raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
+            fd, base, index = self._file(n)
             rows = range(f - start, f - start + count)
-            if (np.diff(offsets.astype(np.int64)) == self.frame_bytes + 4).all():  # back to back: one call
-                self._preadv(fd, [b for i in rows for b in (flat[i], crc_bytes[i])], int(offsets[0]))
+            if base is not None:  # one call, offsets by arithmetic
+                self._preadv(fd, [b for i in rows for b in (flat[i], crc_bytes[i])], base + first * step)
             else:
-                for i, offset in zip(rows, offsets):
-                    self._preadv(fd, [flat[i], crc_bytes[i]], int(offset))
+                offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
+                if (offsets == _MISSING).any() or (lengths != step).any():
+                    raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
+                for i, offset in zip(rows, offsets.tolist()):
+                    self._preadv(fd, [flat[i], crc_bytes[i]], offset)
             f += count
-        for i in range(len(out)):
-            if google_crc32c.value(flat[i]) != int(crcs[i]):
+        for i, stored in enumerate(crcs.tolist()):
+            if crc32c.crc32c(flat[i]) != stored:
                 raise CacheError(f"{self.path}: frame {start + i}: crc32c mismatch (corrupt data)")
         return out
 

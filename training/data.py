@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import math
 import os
+import threading
+import weakref
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -106,6 +109,7 @@ class WindowIndex:
         self.window_split = self.episodes["split"][self.window_episode]
         self.windows_per_episode = np.array([len(s) for s in starts], np.int64)
         self._low_dim: dict[tuple, dict] = {}
+        self.memory = HostMemory()
 
     def windows(self, split: str) -> np.ndarray:
         """Window ids of a split, in table order."""
@@ -141,6 +145,32 @@ class WindowIndex:
         return {a: math.prod(shape) * dtype.itemsize for a, (shape, dtype) in self.frame_fields().items()}
 
 
+class HostMemory:
+    """Recycled CPU memory for batches: a buffer goes back to the pool when the last tensor viewing it is
+    freed (torch.from_numpy keeps the array alive exactly that long), so reuse is never visible to a
+    consumer. Fresh memory costs a page fault per 4 KiB on first touch, which halved the loader's rate
+    here; CUDA's pinned memory is recycled by torch's caching host allocator instead."""
+
+    def __init__(self, keep: int = 16):
+        self.keep, self.free, self.lock = keep, defaultdict(list), threading.Lock()
+
+    def empty(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+        nbytes = math.prod(shape) * dtype.itemsize
+        with self.lock:
+            raw = self.free[nbytes].pop() if self.free[nbytes] else np.empty(nbytes, np.uint8)
+        array = raw.view(_NUMPY[dtype]).reshape(shape)
+        weakref.finalize(array, self._release, nbytes, raw)
+        return torch.from_numpy(array)
+
+    def _release(self, nbytes: int, raw: np.ndarray) -> None:
+        with self.lock:
+            if len(self.free[nbytes]) < self.keep:
+                self.free[nbytes].append(raw)
+
+
+_NUMPY = {torch.float16: np.float16, torch.float32: np.float32, torch.int64: np.int64}
+
+
 # The RGB target of a window is both cameras' patches, primary first: Geometry.reads() key -> half of it.
 TARGET_HALVES = {"rgb_primary": 0, "rgb_wrist": 1}
 
@@ -152,7 +182,7 @@ class WindowBatches:
     the per-episode memo."""
 
     def __init__(self, index: WindowIndex):
-        self.index, self.frame = index, index.frame_fields()
+        self.index, self.frame, self.memory = index, index.frame_fields(), index.memory
         text = index.caches[0].text_embeds
         self.text = (text.shape[1:], torch.from_numpy(text[:0]).dtype)
 
@@ -168,32 +198,35 @@ class WindowBatches:
         return fields | {"text_embeds": self.text}
 
     def empty(self, n: int, pin: bool = False) -> dict[str, torch.Tensor]:
-        return {k: torch.empty((n, *shape), dtype=dtype, pin_memory=pin)
-                for k, (shape, dtype) in self.sample_fields().items()}
+        fields = self.sample_fields().items()
+        if pin:
+            return {k: torch.empty((n, *shape), dtype=dtype, pin_memory=True) for k, (shape, dtype) in fields}
+        return {k: self.memory.empty((n, *shape), dtype) for k, (shape, dtype) in fields}
 
-    def slots(self, batch: dict[str, torch.Tensor], j: int) -> dict[str, torch.Tensor]:
-        """Geometry.reads() key -> where window j of `batch` keeps those frames (a view)."""
+    def slots(self, arrays: dict[str, np.ndarray], j: int) -> dict[str, np.ndarray]:
+        """Geometry.reads() key -> where window j of a batch (as numpy views) keeps those frames."""
         out = {}
         for _, key, _, _ in self.index.geometry.reads():
             if key in TARGET_HALVES:
-                r, h = batch["rgb_target"].shape[1] // 2, TARGET_HALVES[key]
-                out[key] = batch["rgb_target"][j, h * r:(h + 1) * r].unsqueeze(0)
+                r, h = arrays["rgb_target"].shape[1] // 2, TARGET_HALVES[key]
+                out[key] = arrays["rgb_target"][j:j + 1, h * r:(h + 1) * r].reshape(1, r, -1)
             else:
-                out[key] = batch[key][j]
+                out[key] = arrays[key][j]
         return out
 
     def fill(self, windows: Sequence[int], pin: bool = False) -> dict[str, torch.Tensor]:
         """The micro-batch of window ids `windows`, read from the cache."""
         batch = self.empty(len(windows), pin)
+        arrays = {k: v.numpy() for k, v in batch.items()}
         for j, w in enumerate(windows):
             ep, u = int(self.index.window_episode[w]), int(self.index.window_start[w])
-            low, slots = self.index.low_dim(ep), self.slots(batch, j)
+            low, slots = self.index.low_dim(ep), self.slots(arrays, j)
             for a, key, o, n in self.index.geometry.reads():
                 if a in low:
-                    np.copyto(slots[key].numpy(), low[a][u + o:u + o + n])
+                    np.copyto(slots[key], low[a][u + o:u + o + n])
                 else:
-                    self.index.read(ep, a, u + o, u + o + n, out=slots[key].numpy())
-            batch["text_embeds"][j] = torch.from_numpy(self.index.text_embeds(ep))
+                    self.index.read(ep, a, u + o, u + o + n, out=slots[key])
+            arrays["text_embeds"][j] = self.index.text_embeds(ep)
         return batch
 
 
@@ -203,7 +236,7 @@ def read_episode(index: WindowIndex, ep: int) -> dict[str, torch.Tensor]:
     n, out, fields = int(index.windows_per_episode[ep]), {}, index.frame_fields()
     for a, (lo, hi) in index.geometry.ranges(0, n).items():
         shape, dtype = fields[a]
-        out[a] = torch.empty((hi - lo, *shape), dtype=dtype)
+        out[a] = index.memory.empty((hi - lo, *shape), dtype)
         index.read(ep, a, lo, hi, out=out[a].numpy())
     return out
 
@@ -214,11 +247,12 @@ def cut_windows(batches: WindowBatches, windows: Sequence[int], episodes: dict[i
     window, straight into the (pinned) batch."""
     index = batches.index
     batch = batches.empty(len(windows), pin)
+    arrays = {k: v.numpy() for k, v in batch.items()}
     for j, w in enumerate(windows):
         ep, u = int(index.window_episode[w]), int(index.window_start[w])
-        frames, slots = episodes[ep], batches.slots(batch, j)
+        frames, slots = episodes[ep], batches.slots(arrays, j)
         for a, key, _, n in index.geometry.reads():
             # numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)
-            np.copyto(slots[key].numpy(), frames[a][u:u + n].numpy())
-        batch["text_embeds"][j] = torch.from_numpy(index.text_embeds(ep))
+            np.copyto(slots[key], frames[a][u:u + n].numpy())
+        arrays["text_embeds"][j] = index.text_embeds(ep)
     return batch
