@@ -1,7 +1,8 @@
 """Benchmark of stage two. (1) Training samples/s of the `paper` network fed from the cache against online
 encoding (the frozen MAE ViT-B/16, random weights, run on the raw frames inside each step, as Seer trains), same
 batch and device, as a ratio beside the ratio FLOP counts predict. (2) Loader-only windows/s in both shuffle modes,
-as bytes/s against the raw read bandwidth of the cache's shard files (goal >= 80%). Ends with `RESULT {json}`.
+as bytes/s against the raw read bandwidth of the cache's shard files at the same parallelism (goal >= 80%), in
+the steady state and in the first epoch (which also verifies every frame's checksum). Ends with `RESULT {json}`.
 
 The bench cache is written by stage one with a 0-block ViT of ViT-B/16's token layout and width (its tokens cost
 a patch embedding): loading and training speed depend on token shapes, not values. Its text encoder is the tiny
@@ -113,14 +114,18 @@ def flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float, float]:
-    """(windows/s, bytes/window) of one whole epoch of one mode's micro-batches, nothing else done; worker
-    start-up (once per epoch) included."""
+def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float, float, float]:
+    """(windows/s of epoch 0, windows/s of epoch 1, bytes/window) of one mode's micro-batches, nothing else
+    done. Epoch 0 also verifies every frame's checksum and warms the recycled batch memory up, as any run's
+    first epoch does; epoch 1 is the steady state of the epochs after it."""
     order = DataOrder(index, mode, batch_size=batch_size, grad_accum=1, seed=0, shuffle_episodes=4)
-    start, n = time.perf_counter(), 0
-    for batch in micro_batches(order, 0, 0, workers):
-        n += len(batch["actions"])
-    return n / (time.perf_counter() - start), bytes_per_window(index, mode)
+    rates = []
+    for epoch in (0, 1):
+        start, n = time.perf_counter(), 0
+        for batch in micro_batches(order, epoch, 0, workers):
+            n += len(batch["actions"])
+        rates.append(n / (time.perf_counter() - start))
+    return rates[0], rates[1], bytes_per_window(index, mode)
 
 
 def raw_read_rate(cache_dir: Path, readers: int, repeats: int = 3) -> float:
@@ -169,9 +174,11 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
     out = {"raw_read_mb_per_s": round(raw_bps / 1e6, 1), "loader_workers": args.workers,
            "loader_batch_size": args.loader_batch_size}
     for mode in ("window", "episode"):
-        wps, bpw = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
+        first, wps, bpw = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
         out |= {f"{mode}_windows_per_s": round(wps, 1), f"{mode}_bytes_per_window": int(bpw),
-                f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3)}
+                f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3),
+                f"{mode}_first_epoch_windows_per_s": round(first, 1),
+                f"{mode}_first_epoch_of_raw_read": round(first * bpw / raw_bps, 3)}
     return out
 
 
@@ -213,7 +220,9 @@ def main() -> None:
         for m in ("window", "episode"):
             rows += [(f"loader, {m} mode", f"{r[f'{m}_windows_per_s']:10.1f} windows/s  "
                       f"{r[f'{m}_bytes_per_window'] / 1e6:6.3f} MB/window  {r[f'{m}_mb_per_s']:8.1f} MB/s = "
-                      f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%)")]
+                      f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%)"),
+                     ("  first epoch (checksums)", f"{r[f'{m}_first_epoch_windows_per_s']:10.1f} windows/s  "
+                      f"= {r[f'{m}_first_epoch_of_raw_read']:6.1%} of raw")]
     for k, v in rows:
         print(f"  {k:<26} {v}")
     print("RESULT " + json.dumps(result))

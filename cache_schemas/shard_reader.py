@@ -1,6 +1,11 @@
-"""A direct reader for the frame arrays version 1 writes: frames [a, b) with one `pread` per Zarr shard file
-touched and each frame's crc32c verified, instead of Zarr's per-chunk machinery (measured here: ~2 ms per
-call plus ~0.5 ms per frame, several times the raw read of a ViT-B token frame).
+"""A direct reader for the frame arrays version 1 writes: frames [a, b) with one `preadv` per Zarr shard file
+touched, instead of Zarr's per-chunk machinery (measured here: ~2 ms per call plus ~0.5 ms per frame, several
+times the raw read of a ViT-B token frame).
+
+Each frame's crc32c is verified the first time a reader reads it, not at every read: a complete cache never
+changes, and training reads each frame about C times per epoch for many epochs. Checking every read cost the
+training loader 3.4x its rate here (crc32c runs at about the speed of the read itself); checking once costs
+the first epoch only. `worlddit inspect` checks every chunk at any time.
 
 It reads exactly the layout `v1.array_layout` declares, as the Zarr v3 sharding spec defines it: inner chunks of
 one frame encoded `bytes` (little endian) + `crc32c`, the index (offset, length as uint64 per chunk) `bytes` +
@@ -40,6 +45,7 @@ class FrameArray:
         self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
         self._files: dict[int, tuple[int, int | None, np.ndarray]] = {}  # file -> (fd, base offset, index)
         self._lock = threading.Lock()  # reads (pread) are thread-safe; opening a file once needs the lock
+        self._verified = np.zeros(self.shape[0], bool)  # frames whose crc32c this reader has checked
 
     def __del__(self):
         for fd, _, _ in getattr(self, "_files", {}).values():
@@ -80,7 +86,7 @@ class FrameArray:
     def read_into(self, start: int, stop: int, out: np.ndarray) -> np.ndarray:
         """Frames [start, stop) into `out`, a C-contiguous (stop - start, *frame_shape) array of this dtype.
         The kernel scatters each chunk straight into its frame of `out` and its crc32c aside (`preadv`), so
-        the bytes are copied once, as a plain file read copies them."""
+        the bytes are copied once, as a plain file read copies them; frames not read before are checked."""
         if out.shape != (stop - start, *self.frame_shape) or out.dtype != self.dtype or not out.flags.c_contiguous:
             raise ValueError(f"{self.path}: out is {out.dtype}{out.shape}, frames [{start}, {stop}) need "
                              f"a C-contiguous {self.dtype}{(stop - start, *self.frame_shape)}")
@@ -102,9 +108,10 @@ class FrameArray:
                 for i, offset in zip(rows, offsets.tolist()):
                     self._preadv(fd, [flat[i], crc_bytes[i]], offset)
             f += count
-        for i, stored in enumerate(crcs.tolist()):
-            if crc32c.crc32c(flat[i]) != stored:
+        for i in np.flatnonzero(~self._verified[start:stop]).tolist():
+            if crc32c.crc32c(flat[i]) != int(crcs[i]):
                 raise CacheError(f"{self.path}: frame {start + i}: crc32c mismatch (corrupt data)")
+            self._verified[start + i] = True  # threads may race here: at worst a frame is checked twice
         return out
 
     def _preadv(self, fd: int, buffers: list, offset: int) -> None:

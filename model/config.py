@@ -1,4 +1,4 @@
-"""The network's typed configuration and its two presets (`paper`, `tiny`)."""
+"""The network's typed configuration and its presets (`paper`, `tiny`, `demo`)."""
 
 from __future__ import annotations
 
@@ -61,6 +61,12 @@ class WorldDiTConfig:
                      resampler_heads=2, resampler_head_dim=16)
         return cls(**{**small, **overrides})
 
+    @classmethod
+    def demo(cls, **overrides: Any) -> "WorldDiTConfig":
+        """The CPU demo's network: tiny widths, but the paper's K = 6 latents per image and 3 blocks, so the
+        context can say where the objects are (K = 2 was seen to miss the grasp). ~1.4x tiny's step time."""
+        return cls.tiny(**{"num_latents": 6, "depth": 3, **overrides})
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -74,4 +80,4 @@ class WorldDiTConfig:
 
 
 # name -> factory taking overrides, e.g. PRESETS["tiny"](token_dim=192)
-PRESETS = {"paper": WorldDiTConfig.paper, "tiny": WorldDiTConfig.tiny}
+PRESETS = {"paper": WorldDiTConfig.paper, "tiny": WorldDiTConfig.tiny, "demo": WorldDiTConfig.demo}

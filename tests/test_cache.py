@@ -308,7 +308,10 @@ def test_torchrun_ranks_write_disjoint_shards_identically(raw_suite, tiny_encode
 def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_encoders, tmp_path, monkeypatch):
     import zarr
 
+    from cache_schemas import shard_reader
     from cache_schemas.shard_reader import FrameArray, open_frame_array
+
+    real_crc = shard_reader.crc32c.crc32c
 
     monkeypatch.setattr(v1, "FRAMES_PER_FILE", 8)  # several Zarr shard files per array, partial last one
     out = tmp_path / "c"
@@ -325,6 +328,11 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
             np.testing.assert_array_equal(into, slow[a:b])
     with pytest.raises(ValueError, match="C-contiguous"):
         fast.read_into(0, 2, np.empty((2, *fast.frame_shape), fast.dtype)[:, ::-1])
+    checked = []  # each frame's checksum is computed the first time a reader reads it, not at every read
+    monkeypatch.setattr(shard_reader.crc32c, "crc32c", lambda data: checked.append(1) or real_crc(data))
+    reader = open_frame_array(cache.shard_dir(0) / "image_tokens" / "wrist")
+    reader[0:4], reader[2:6], reader[0:6]
+    assert len(checked) == 6 + 1  # and the shard file's index, once
     path = cache.shard_dir(0) / "image_tokens" / "primary"
     chunk = path / "c" / "1" / "0" / "0"
     data = bytearray(chunk.read_bytes())

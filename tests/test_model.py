@@ -60,6 +60,8 @@ def test_config_presets_and_dict_round_trip():
     assert (paper.hidden, paper.depth, paper.heads, paper.num_registers, paper.num_latents) == (1024, 4, 16, 4, 6)
     assert (paper.context_steps, paper.horizon, paper.rgb_tokens, paper.context_tokens) == (3, 7, 128, 50)
     assert PRESETS["tiny"](token_dim=192).token_dim == 192
+    demo = PRESETS["demo"](token_dim=64)
+    assert (demo.hidden, demo.depth, demo.context_tokens) == (64, 3, paper.context_tokens)  # the paper's layout
     assert WorldDiTConfig.from_dict(json.loads(json.dumps(CFG.to_dict()))) == CFG
     with pytest.raises(ValueError, match="unknown"):
         WorldDiTConfig.from_dict({**CFG.to_dict(), "bogus": 1})
