@@ -55,6 +55,7 @@ DEMO_SUITE      ?= libero_spatial
 DEMO_TASK       ?= 0
 DEMO_EPISODES   ?= 40
 DEMO_NOISE      ?= 0.2
+DEMO_NOISE_SEEDS ?= 0
 DEMO_MAE_STEPS  ?= 1200
 DEMO_STEPS      ?= 3000
 DEMO_BATCH      ?= 32
@@ -66,19 +67,22 @@ DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_S
                   --num-envs $(DEMO_EVAL_ENVS) --video --resume
 
 demo:
-	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations, clean and with noise $(DEMO_NOISE) (init states 0..$$(($(DEMO_EPISODES)-1)))"
+	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations, clean and with noise $(DEMO_NOISE) (seeds $(DEMO_NOISE_SEEDS); init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
 	    --out $(DEMO)/raw_clean
-	$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
-	    --noise $(DEMO_NOISE) --seed 1 --out $(DEMO)/raw_noise
+	for seed in $(DEMO_NOISE_SEEDS); do $(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+	    --episodes $(DEMO_EPISODES) --workers 2 --noise $(DEMO_NOISE) --seed $$seed --out $(DEMO)/raw_noise$$seed \
+	    || exit 1; done
 	@echo "== 2/6 TINY encoders (not the paper's): a 64-wide ViT pretrained as an MAE on these frames, a random CLIP text tower"
 	$(WORLDDIT) tiny-encoders $(DEMO)/encoders
 	$(WORLDDIT) pretrain-encoder $(DEMO)/raw_clean --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS)
 	@echo "== 3/6 stage one: cache"
 	$(WORLDDIT) cache $(DEMO)/raw_clean --suite $(DEMO_SUITE) --out $(DEMO)/cache_clean $(DEMO_ENC) --val-fraction 0.05 --overwrite
-	$(WORLDDIT) cache $(DEMO)/raw_noise --suite $(DEMO_SUITE) --out $(DEMO)/cache_noise $(DEMO_ENC) --val-fraction 0.05 --overwrite
+	for seed in $(DEMO_NOISE_SEEDS); do $(WORLDDIT) cache $(DEMO)/raw_noise$$seed --suite $(DEMO_SUITE) \
+	    --out $(DEMO)/cache_noise$$seed $(DEMO_ENC) --val-fraction 0.05 --overwrite || exit 1; done
 	@echo "== 4/6 stage two: train"
-	$(WORLDDIT) train --cache $(DEMO)/cache_clean --cache $(DEMO)/cache_noise --out $(DEMO)/run --preset demo \
+	$(WORLDDIT) train --cache $(DEMO)/cache_clean $(foreach s,$(DEMO_NOISE_SEEDS),--cache $(DEMO)/cache_noise$(s)) \
+	    --out $(DEMO)/run --preset demo \
 	    --max-steps $(DEMO_STEPS) --batch-size $(DEMO_BATCH) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_EPISODES)..49"
 	$(DEMO_EVAL) --first-init $(DEMO_EPISODES) --episodes-per-task $$((50-$(DEMO_EPISODES))) --out $(DEMO)/eval_heldout
