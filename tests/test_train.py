@@ -23,7 +23,8 @@ from pipeline.build import CacheConfig, build_cache
 from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
-from training.data import Geometry, WindowBatches, WindowIndex, cut_windows, pooled_stats, read_episode
+from training.data import (Geometry, HostMemory, WindowBatches, WindowIndex, cut_windows, pooled_stats,
+                           read_episode)
 from training.loader import bytes_per_window, micro_batches, ordered_map
 from training.order import DataOrder
 
@@ -142,6 +143,19 @@ def test_ordered_map_keeps_order_and_raises_at_the_failing_item():
     with pytest.raises(KeyError, match="item 5"):
         next(results)
     assert list(ordered_map(square, [3, 2], threads=0, ahead=0)) == [9, 4]
+
+
+def test_host_memory_is_recycled_only_once_nothing_views_it():
+    memory = HostMemory()
+    batch = memory.empty((4, 5), torch.float32)
+    batch.fill_(1.0)
+    view, address = batch[1], batch.data_ptr()
+    del batch
+    other = memory.empty((4, 5), torch.float32)  # the view still holds the first buffer
+    assert other.data_ptr() != address and float(view.sum()) == 5.0
+    del view
+    assert memory.empty((4, 5), torch.float32).data_ptr() == address
+    assert memory.empty((2, 5), torch.float16).shape == (2, 5)  # another size: fresh memory
 
 
 def test_pooled_stats_are_count_weighted():

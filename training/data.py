@@ -89,6 +89,32 @@ def pooled_stats(caches: Sequence[Cache]) -> dict:
     return out
 
 
+class HostMemory:
+    """Recycled CPU memory for batches: a buffer goes back to the pool when the last tensor viewing it is
+    freed (torch.from_numpy keeps the array alive exactly that long), so reuse is never visible to a
+    consumer. Fresh memory costs a page fault per 4 KiB on first touch, which halved the loader's rate
+    here; CUDA's pinned memory is recycled by torch's caching host allocator instead."""
+
+    def __init__(self, keep: int = 16):
+        self.keep, self.free, self.lock = keep, defaultdict(list), threading.Lock()
+
+    def empty(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+        nbytes = math.prod(shape) * dtype.itemsize
+        with self.lock:
+            raw = self.free[nbytes].pop() if self.free[nbytes] else np.empty(nbytes, np.uint8)
+        array = raw.view(_NUMPY[dtype]).reshape(shape)
+        weakref.finalize(array, self._release, nbytes, raw)
+        return torch.from_numpy(array)
+
+    def _release(self, nbytes: int, raw: np.ndarray) -> None:
+        with self.lock:
+            if len(self.free[nbytes]) < self.keep:
+                self.free[nbytes].append(raw)
+
+
+_NUMPY = {torch.float16: np.float16, torch.float32: np.float32, torch.int64: np.int64}
+
+
 class WindowIndex:
     """Every full window of every episode of every cache, with its split, as flat numpy columns.
     An episode is identified by its row `ep` in this index (cache + episode_index)."""
@@ -143,32 +169,6 @@ class WindowIndex:
     def frame_bytes(self) -> dict[str, int]:
         """Bytes per frame of each array a window reads."""
         return {a: math.prod(shape) * dtype.itemsize for a, (shape, dtype) in self.frame_fields().items()}
-
-
-class HostMemory:
-    """Recycled CPU memory for batches: a buffer goes back to the pool when the last tensor viewing it is
-    freed (torch.from_numpy keeps the array alive exactly that long), so reuse is never visible to a
-    consumer. Fresh memory costs a page fault per 4 KiB on first touch, which halved the loader's rate
-    here; CUDA's pinned memory is recycled by torch's caching host allocator instead."""
-
-    def __init__(self, keep: int = 16):
-        self.keep, self.free, self.lock = keep, defaultdict(list), threading.Lock()
-
-    def empty(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
-        nbytes = math.prod(shape) * dtype.itemsize
-        with self.lock:
-            raw = self.free[nbytes].pop() if self.free[nbytes] else np.empty(nbytes, np.uint8)
-        array = raw.view(_NUMPY[dtype]).reshape(shape)
-        weakref.finalize(array, self._release, nbytes, raw)
-        return torch.from_numpy(array)
-
-    def _release(self, nbytes: int, raw: np.ndarray) -> None:
-        with self.lock:
-            if len(self.free[nbytes]) < self.keep:
-                self.free[nbytes].append(raw)
-
-
-_NUMPY = {torch.float16: np.float16, torch.float32: np.float32, torch.int64: np.int64}
 
 
 # The RGB target of a window is both cameras' patches, primary first: Geometry.reads() key -> half of it.
