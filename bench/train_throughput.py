@@ -24,7 +24,6 @@ from timm.models import build_model_with_cfg, generate_default_cfgs, register_mo
 from timm.models.vision_transformer import VisionTransformer
 from torch.utils.flop_counter import FlopCounterMode
 
-from cache_schemas import open_cache
 from pipeline.build import CacheConfig, build_cache
 from pipeline.encoders import load_image_encoder
 from pipeline.libero_hdf5 import LiberoFile
