@@ -333,6 +333,21 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
     reader = open_frame_array(cache.shard_dir(0) / "image_tokens" / "wrist")
     reader[0:4], reader[2:6], reader[0:6]
     assert len(checked) == 6 + 1  # and the shard file's index, once
+    monkeypatch.setattr(shard_reader.crc32c, "crc32c", real_crc)
+    # chunks not back to back (v1 never writes them so, the sharding spec allows it): read one by one
+    ee = cache.shard_dir(0) / "state" / "ee"
+    before = zarr.open_array(ee, mode="r")[0:8]
+    file, size = ee / "c" / "0" / "0", open_frame_array(ee).frame_bytes + 4
+    raw = file.read_bytes()
+    body, index = bytearray(raw[:-(8 * 16 + 4)]), np.frombuffer(raw[-(8 * 16 + 4):-4], "<u8").reshape(8, 2).copy()
+    (a0, _), (a1, _) = index[0], index[1]
+    body[a0:a0 + size], body[a1:a1 + size] = body[a1:a1 + size], body[a0:a0 + size]
+    index[[0, 1], 0] = a1, a0
+    file.write_bytes(bytes(body) + index.tobytes() + real_crc(index.tobytes()).to_bytes(4, "little"))
+    swapped = open_frame_array(ee)
+    assert swapped._file(0)[1] is None  # irregular: no offset arithmetic
+    np.testing.assert_array_equal(swapped[0:8], before)
+    np.testing.assert_array_equal(zarr.open_array(ee, mode="r")[0:8], before)
     path = cache.shard_dir(0) / "image_tokens" / "primary"
     chunk = path / "c" / "1" / "0" / "0"
     data = bytearray(chunk.read_bytes())
