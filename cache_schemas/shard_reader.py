@@ -28,9 +28,9 @@ _CHUNK_CODECS = [{"name": "bytes", "configuration": {"endian": "little"}}, {"nam
 _MISSING = np.uint64(2**64 - 1)  # the sharding spec's offset/length of an absent chunk
 
 
-def _crc_ok(data, stored: bytes) -> bool:
+def _crc_ok(data, stored: int) -> bool:
     # the `crc32c` package, not zarr's google-crc32c: it releases the GIL, so loader threads check in parallel
-    return crc32c.crc32c(data) == int.from_bytes(stored, "little")
+    return crc32c.crc32c(data) == stored
 
 
 class FrameArray:
@@ -68,7 +68,7 @@ class FrameArray:
         frames = self.frames_per_file  # the index spans the whole shard shape, even for the last, partial file
         size = frames * 16 + 4
         raw = os.pread(fd, size, os.fstat(fd).st_size - size)
-        if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], raw[-4:]):
+        if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], int.from_bytes(raw[-4:], "little")):
             os.close(fd)
             raise CacheError(f"{path}: shard index damaged (crc32c mismatch)")
         index = np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
@@ -109,7 +109,7 @@ class FrameArray:
                     self._preadv(fd, [flat[i], crc_bytes[i]], offset)
             f += count
         for i in np.flatnonzero(~self._verified[start:stop]).tolist():
-            if crc32c.crc32c(flat[i]) != int(crcs[i]):
+            if not _crc_ok(flat[i], int(crcs[i])):
                 raise CacheError(f"{self.path}: frame {start + i}: crc32c mismatch (corrupt data)")
             self._verified[start + i] = True  # threads may race here: at worst a frame is checked twice
         return out

@@ -23,8 +23,7 @@ from pipeline.build import CacheConfig, build_cache
 from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
-from training.data import (Geometry, HostMemory, WindowBatches, WindowIndex, cut_windows, pooled_stats,
-                           read_episode)
+from training.data import Geometry, HostMemory, WindowBatches, WindowIndex, pooled_stats, read_episode
 from training.loader import bytes_per_window, micro_batches, ordered_map
 from training.order import DataOrder
 
@@ -96,7 +95,7 @@ def test_sample_follows_the_batch_contract(cache_dir):
     task = cache.episodes["task_index"][cache.episodes["episode_index"] == e][0]
     np.testing.assert_array_equal(s["text_embeds"], cache.text_embeds[task])
     # the episode buffer cuts the very same window
-    b = {k: v[0] for k, v in cut_windows(batches, [w], {ep: read_episode(index, ep)}).items()}
+    b = {k: v[0] for k, v in batches.cut([w], {ep: read_episode(index, ep)}).items()}
     assert all(torch.equal(s[k], b[k]) for k in s)
 
 

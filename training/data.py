@@ -102,7 +102,7 @@ class HostMemory:
         nbytes = math.prod(shape) * dtype.itemsize
         with self.lock:
             raw = self.free[nbytes].pop() if self.free[nbytes] else np.empty(nbytes, np.uint8)
-        array = raw.view(_NUMPY[dtype]).reshape(shape)
+        array = raw.view(torch.empty(0, dtype=dtype).numpy().dtype).reshape(shape)
         weakref.finalize(array, self._release, nbytes, raw)
         return torch.from_numpy(array)
 
@@ -110,9 +110,6 @@ class HostMemory:
         with self.lock:
             if len(self.free[nbytes]) < self.keep:
                 self.free[nbytes].append(raw)
-
-
-_NUMPY = {torch.float16: np.float16, torch.float32: np.float32, torch.int64: np.int64}
 
 
 class WindowIndex:
@@ -215,17 +212,32 @@ class WindowBatches:
         return out
 
     def fill(self, windows: Sequence[int], pin: bool = False) -> dict[str, torch.Tensor]:
-        """The micro-batch of window ids `windows`, read from the cache."""
-        batch = self.empty(len(windows), pin)
-        arrays = {k: v.numpy() for k, v in batch.items()}
-        for j, w in enumerate(windows):
-            ep, u = int(self.index.window_episode[w]), int(self.index.window_start[w])
-            low, slots = self.index.low_dim(ep), self.slots(arrays, j)
+        """The micro-batch of window ids `windows`, read from the cache (the LOW_DIM arrays from the memo)."""
+        def read(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
+            low = self.index.low_dim(ep)
             for a, key, o, n in self.index.geometry.reads():
                 if a in low:
                     np.copyto(slots[key], low[a][u + o:u + o + n])
                 else:
                     self.index.read(ep, a, u + o, u + o + n, out=slots[key])
+        return self._assemble(windows, pin, read)
+
+    def cut(self, windows: Sequence[int], episodes: dict[int, dict[str, torch.Tensor]], pin: bool = False
+            ) -> dict[str, torch.Tensor]:
+        """The micro-batch of `windows` cut from buffered episodes (`read_episode` items): one copy per array
+        and window. numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)."""
+        def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
+            for a, key, _, n in self.index.geometry.reads():
+                np.copyto(slots[key], episodes[ep][a][u:u + n].numpy())
+        return self._assemble(windows, pin, copy)
+
+    def _assemble(self, windows: Sequence[int], pin: bool, copy_window) -> dict[str, torch.Tensor]:
+        """A batch allocated whole; `copy_window(ep, u, slots)` writes window (ep, u)'s frames into its slots."""
+        batch = self.empty(len(windows), pin)
+        arrays = {k: v.numpy() for k, v in batch.items()}
+        for j, w in enumerate(windows):
+            ep = int(self.index.window_episode[w])
+            copy_window(ep, int(self.index.window_start[w]), self.slots(arrays, j))
             arrays["text_embeds"][j] = self.index.text_embeds(ep)
         return batch
 
@@ -239,20 +251,3 @@ def read_episode(index: WindowIndex, ep: int) -> dict[str, torch.Tensor]:
         out[a] = index.memory.empty((hi - lo, *shape), dtype)
         index.read(ep, a, lo, hi, out=out[a].numpy())
     return out
-
-
-def cut_windows(batches: WindowBatches, windows: Sequence[int], episodes: dict[int, dict[str, torch.Tensor]],
-                pin: bool = False) -> dict[str, torch.Tensor]:
-    """A micro-batch of windows cut from buffered episodes (`read_episode` items): one copy per array and
-    window, straight into the (pinned) batch."""
-    index = batches.index
-    batch = batches.empty(len(windows), pin)
-    arrays = {k: v.numpy() for k, v in batch.items()}
-    for j, w in enumerate(windows):
-        ep, u = int(index.window_episode[w]), int(index.window_start[w])
-        frames, slots = episodes[ep], batches.slots(arrays, j)
-        for a, key, _, n in index.geometry.reads():
-            # numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)
-            np.copyto(slots[key], frames[a][u:u + n].numpy())
-        arrays["text_embeds"][j] = index.text_embeds(ep)
-    return batch

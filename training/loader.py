@@ -1,6 +1,6 @@
 """Micro-batch iterators over a DataOrder, from any position of an epoch.
 
-Loading is reads and copies, both of which release the GIL (`os.preadv`, torch copies), so it runs in
+Loading is reads and copies, both of which release the GIL (`os.preadv`, numpy copies), so it runs in
 threads of the training process: no worker processes, no shared-memory hand-over, no pickling. Every batch
 is allocated whole (pinned for CUDA) and filled in place.
 
@@ -20,7 +20,7 @@ from typing import Callable, Iterable, Iterator
 
 import torch
 
-from training.data import LOW_DIM, WindowBatches, WindowIndex, cut_windows, read_episode
+from training.data import LOW_DIM, WindowBatches, WindowIndex, read_episode
 from training.order import DataOrder
 
 Batch = dict[str, torch.Tensor]
@@ -69,7 +69,7 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
         groups.append((eps, windows[first:]))
         first = 0
     cuts = _episode_cuts(order.index, groups, order.batch_size, workers, order.shuffle_episodes)
-    yield from ordered_map(lambda job: cut_windows(batches, *job, pin=pin), cuts, workers, 2 * workers)
+    yield from ordered_map(lambda job: batches.cut(*job, pin=pin), cuts, workers, 2 * workers)
 
 
 def _episode_cuts(index: WindowIndex, groups, batch_size: int, workers: int, buffer: int) -> Iterator:
