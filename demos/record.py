@@ -37,12 +37,16 @@ class DemoDataConfig:
     workers: int = 1
     noise: float = 0.0  # std of Gaussian noise added to the executed position action; labels stay clean
     seed: int = 0  # noise seed
+    # Steps recorded after the environment reports success (the expert keeps releasing): without them the
+    # gripper's opening, which ends an episode, appears only at the tail of the last few action chunks.
+    steps_after_success: int = 10
 
 
 @dataclass
 class Rollout:
     success: bool
-    steps: int
+    steps: int  # up to and including the step that succeeded (all steps when it did not)
+    length: int  # steps executed: `steps` plus those after success
     demo: RawDemo | None  # only when recorded (rendered env)
 
 
@@ -61,14 +65,15 @@ def noise_seed(seed: int, task_index: int, init_index: int) -> list[int]:
 
 
 def rollout(env: LiberoEnv, init_index: int, plan: GraspPlan, *, noise: float = 0.0, seed=0,
-            max_steps: int | None = None) -> Rollout:
-    """Run the expert from init state `init_index`; with a rendering env, also record the episode."""
+            max_steps: int | None = None, steps_after_success: int = 0) -> Rollout:
+    """Run the expert from init state `init_index` until success (then `steps_after_success` more) or
+    `max_steps`; with a rendering env, also record the episode. `steps` counts the steps up to success."""
     obs = env.reset(init_index)
     expert = PickPlaceExpert(*pick_and_place_objects(env), plan)
     rng = np.random.default_rng(seed)
     steps: list[tuple[dict, np.ndarray, np.ndarray]] = []  # (obs_t, sim state_t, clean action_t)
-    rewards, done = [], False
-    while not done and len(rewards) < (max_steps or env.max_steps):
+    rewards, success_at, steps_left = [], None, max_steps or env.max_steps
+    while steps_left > 0:
         action = expert.act(obs)
         executed = action.copy()
         if noise > 0:
@@ -77,8 +82,11 @@ def rollout(env: LiberoEnv, init_index: int, plan: GraspPlan, *, noise: float = 
             steps.append((obs, env.sim_state(), action))
         obs, reward, done, _ = env.step(executed)
         rewards.append(reward)
+        steps_left -= 1
+        if done and success_at is None:
+            success_at, steps_left = len(rewards), steps_after_success
     demo = _raw_demo(env, steps, rewards) if env.render else None
-    return Rollout(success=bool(done), steps=len(rewards), demo=demo)
+    return Rollout(success=success_at is not None, steps=success_at or len(rewards), length=len(rewards), demo=demo)
 
 
 def _raw_demo(env: LiberoEnv, steps, rewards) -> RawDemo:
@@ -157,29 +165,28 @@ def _load_episode(path: Path) -> tuple[EpisodeResult, RawDemo | None]:
     return result, demo
 
 
-def _record_init_states(suite: str, task_index: int, init_indices: list[int], noise: float, seed: int,
-                        out: Path) -> list[EpisodeResult]:
+def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list[int]) -> list[EpisodeResult]:
     """Worker: probe and record a run of init states of one task, each saved as it finishes; init states
     already saved by an earlier (interrupted) run are skipped."""
+    out = Path(cfg.out)
     todo = [i for i in init_indices if not _episode_file(out, task_index, i).is_file()]
     if not todo:
         return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
-    with LiberoEnv(suite, task_index, render=False) as probe_env, LiberoEnv(suite, task_index) as record_env:
+    with LiberoEnv(cfg.suite, task_index, render=False) as probe_env, LiberoEnv(cfg.suite, task_index) as record_env:
         for init_index in todo:
-            episode_seed = noise_seed(seed, task_index, init_index)
+            noise = dict(noise=cfg.noise, seed=noise_seed(cfg.seed, task_index, init_index))
             t0 = time.perf_counter()
             chosen, tries = None, 0
             for offset in GRASP_OFFSETS_Y:
                 tries += 1
-                if rollout(probe_env, init_index, GraspPlan(grasp_offset_y=offset), noise=noise,
-                           seed=episode_seed).success:
+                if rollout(probe_env, init_index, GraspPlan(grasp_offset_y=offset), **noise).success:
                     chosen = offset
                     break
             t1 = time.perf_counter()
             recorded = None
             if chosen is not None:
-                recorded = rollout(record_env, init_index, GraspPlan(grasp_offset_y=chosen), noise=noise,
-                                   seed=episode_seed)
+                recorded = rollout(record_env, init_index, GraspPlan(grasp_offset_y=chosen), **noise,
+                                   steps_after_success=cfg.steps_after_success)
             t2 = time.perf_counter()
             # Rendering does not change the physics, so the rerun repeats the probe; kept only if it succeeded.
             success = recorded is not None and recorded.success
@@ -205,14 +212,15 @@ def record_demos(cfg: DemoDataConfig) -> dict:
     if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
         raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
                          f"each task has 0..{INIT_STATES_PER_TASK - 1}")
-    settings = {"suite": cfg.suite, "noise": cfg.noise, "seed": cfg.seed}
+    settings = {"suite": cfg.suite, "noise": cfg.noise, "seed": cfg.seed,
+                "steps_after_success": cfg.steps_after_success}
     settings_file = out / EPISODES_DIR / "settings.json"
     if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
         raise ValueError(f"{out} holds episodes of an interrupted run with other settings "
                          f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
     settings_file.parent.mkdir(parents=True, exist_ok=True)
     settings_file.write_text(json.dumps(settings))
-    jobs = [(cfg.suite, t, chunk, cfg.noise, cfg.seed, out) for t in cfg.tasks
+    jobs = [(cfg, t, chunk) for t in cfg.tasks
             for chunk in _split(init_indices, max(1, cfg.workers))]
     if cfg.workers > 1:
         # spawn, not fork: each worker opens its own MuJoCo/EGL context.

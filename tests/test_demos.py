@@ -10,17 +10,20 @@ import numpy as np
 import pytest
 
 from demos.expert import GraspPlan, PickPlaceExpert
-from demos.record import noise_seed, pick_and_place_objects, rollout, write_task_file
+from demos.record import DemoDataConfig, noise_seed, pick_and_place_objects, rollout, write_task_file
 from pipeline.libero_hdf5 import LiberoFile
 from simulator import LiberoEnv, frames_from_obs, state_from_obs
 
 pytestmark = pytest.mark.sim
 
 
-def test_expert_succeeds_without_rendering():
+def test_expert_succeeds_without_rendering_and_runs_on_after_success():
     with LiberoEnv("libero_spatial", 0, render=False) as env:
         result = rollout(env, 0, GraspPlan())
+        longer = rollout(env, 0, GraspPlan(), steps_after_success=5)
     assert result.success and result.steps <= env.max_steps and result.demo is None
+    assert result.length == result.steps
+    assert longer.success and (longer.steps, longer.length) == (result.steps, result.steps + 5)
 
 
 def test_noise_is_executed_and_reproducible():
@@ -107,4 +110,4 @@ def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, 
     assert loaded_result == result and loaded.model_file == demo.model_file
     np.testing.assert_array_equal(loaded.agentview_rgb, demo.agentview_rgb)
     # A rerun finds init state 7 done: no simulator is built, the saved result comes back.
-    assert _record_init_states("libero_spatial", 0, [7], 0.0, 0, tmp_path) == [result]
+    assert _record_init_states(DemoDataConfig("libero_spatial", tmp_path), 0, [7]) == [result]
