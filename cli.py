@@ -128,6 +128,8 @@ def train(
     seed: Optional[int] = typer.Option(None),
     context_steps: Optional[int] = typer.Option(None, help="C: observation steps per window (default 3)."),
     horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default 7)."),
+    state_noise: Optional[float] = typer.Option(
+        None, help="Std of training-time noise on the standardized state inputs (0: off)."),
 ) -> None:
     """Stage two: train the policy from caches alone (torchrun for several GPUs or nodes)."""
     from training import TrainConfig, train as run_training
@@ -136,7 +138,24 @@ def train(
         preset, caches=cache, out=out, init=init, resume=resume or None, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, grad_accum=grad_accum, lr=lr, bf16=bf16, ema_decay=ema_decay,
         compile=compile or None, shuffle=shuffle, workers=workers, val_every=val_every, save_every=save_every,
-        keep=keep, log_every=log_every, device=device, seed=seed, context_steps=context_steps, horizon=horizon))
+        keep=keep, log_every=log_every, device=device, seed=seed, context_steps=context_steps, horizon=horizon,
+        state_noise=state_noise))
+
+
+@app.command("probe-inputs")
+def probe_inputs(
+    checkpoint: Path = typer.Argument(..., help="Policy checkpoint directory."),
+    cache: List[Path] = typer.Option(..., help="Cache directory (repeat for several), as trained on."),
+    split: str = typer.Option("val", help="Windows of this split: val | train."),
+    windows: int = typer.Option(256, help="Evenly spaced windows probed."),
+    seed: int = typer.Option(0, help="Sampling noise seed (the same for every prediction)."),
+) -> None:
+    """Which inputs a policy acts on: how far its actions move when one input group is swapped between windows,
+    relative to how far the labels differ (~1 followed, ~0 ignored)."""
+    from training.probe import probe_checkpoint
+
+    for group, value in probe_checkpoint(checkpoint, cache, split, windows, seed).items():
+        typer.echo(f"{group:16s} {value:6.3f}")
 
 
 # ---- stage three (issue 5): `eval` -----------------------------------------------------------------------
@@ -180,12 +199,14 @@ def demo_data(
     workers: int = typer.Option(1, help="Processes that split the episodes."),
     noise: float = typer.Option(0.0, help="Std of Gaussian noise on the executed position action (clean labels)."),
     seed: int = typer.Option(0, help="Seed of the noise."),
+    steps_after_success: int = typer.Option(10, help="Steps recorded after success, so the release is shown."),
 ) -> None:
     """Record scripted-expert demonstrations in the simulator, in the raw LIBERO HDF5 layout."""
     from demos.record import DemoDataConfig, record_demos
 
     record_demos(DemoDataConfig(suite=suite, out=out, tasks=_ints(tasks), episodes=episodes, first_init=first_init,
-                                workers=workers, noise=noise, seed=seed))
+                                workers=workers, noise=noise, seed=seed,
+                                steps_after_success=steps_after_success))
 
 
 if __name__ == "__main__":

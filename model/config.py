@@ -34,6 +34,10 @@ class WorldDiTConfig:
     num_flow_steps: int = 20
     w_action: float = 0.1
     w_rgb: float = 0.001
+    # training only: std of Gaussian noise added to the standardized state inputs. With few demonstrations the
+    # exact eef position identifies where a demonstration was, so an unregularized network was seen to imitate
+    # from the state alone and ignore the cameras (tests/ and README: "Demo results").
+    state_noise: float = 0.0
     use_rgb: bool = True              # world objective on/off (ablations); off drops the RGB modules
 
     def __post_init__(self) -> None:

@@ -12,7 +12,7 @@ from .worlddit import WorldDiT
 Velocity = Callable[[torch.Tensor, int], torch.Tensor]  # (x at tau = i / num_steps, step i) -> v
 
 
-def _draw(sample: Callable, shape: tuple[int, ...], like: torch.Tensor,
+def draw(sample: Callable, shape: tuple[int, ...], like: torch.Tensor,
           generator: Optional[torch.Generator]) -> torch.Tensor:
     """torch.randn / torch.rand on the generator's device, then moved to `like`'s device and dtype: a CPU
     generator seeds CPU and CUDA runs alike."""
@@ -23,8 +23,8 @@ def _draw(sample: Callable, shape: tuple[int, ...], like: torch.Tensor,
 def noisy_pair(y: torch.Tensor, generator: Optional[torch.Generator] = None,
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """y (B, ...) -> x_tau = (1 - tau) eps + tau y, tau (B,) ~ U[0, 1], target velocity y - eps."""
-    eps = _draw(torch.randn, y.shape, y, generator)
-    tau = _draw(torch.rand, y.shape[:1], y, generator)
+    eps = draw(torch.randn, y.shape, y, generator)
+    tau = draw(torch.rand, y.shape[:1], y, generator)
     t = tau.view(-1, *([1] * (y.dim() - 1)))
     return (1 - t) * eps + t * y, tau, y - eps
 
@@ -69,7 +69,7 @@ def sample_actions(net: WorldDiT, obs: dict[str, torch.Tensor], num_steps: int,
     each step (the reference the cache is tested against)."""
     like = obs["state_ee"]
     batch = like.shape[0]
-    x0 = _draw(torch.randn, (batch, net.config.horizon, net.config.action_dim), like, generator)
+    x0 = draw(torch.randn, (batch, net.config.horizon, net.config.action_dim), like, generator)
     taus = euler_taus(num_steps, like)
     context = net.context_tokens(obs)
     if use_cache:

@@ -13,11 +13,12 @@ import torch
 from torch import nn
 
 from .config import WorldDiTConfig
-from .flow import flow_matching_loss, sample_actions
+from .flow import draw, flow_matching_loss, sample_actions
 from .worlddit import CAMERAS, WorldDiT
 
 STD_FLOOR = 1e-2  # a (near-)constant dimension would otherwise blow up to huge normalized values
-NORMALIZED = ("action", "state_ee", "state_gripper")
+STATES = ("state_ee", "state_gripper")
+NORMALIZED = ("action", *STATES)
 
 
 class Standardize(nn.Module):
@@ -58,7 +59,7 @@ class WorldDiTPolicy(nn.Module):
                 raise ValueError(f"{name} has shape {tuple(obs[name].shape)}; the config expects "
                                  f"(B, C, {1 + cfg.num_patches}, {cfg.token_dim}) (num_patches, token_dim)")
         out = {name: obs[name].to(ref) for name in (*CAMERAS, "text_embeds")}
-        for name in ("state_ee", "state_gripper"):
+        for name in STATES:
             out[name] = self.normalizers[name](obs[name]).to(ref)
         return out
 
@@ -66,6 +67,10 @@ class WorldDiTPolicy(nn.Module):
                      generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
         """Flow-matching loss on a raw batch: {"loss", "loss_action", "loss_rgb"} (scalars)."""
         obs = self.normalize_obs(batch)
+        if self.training and self.config.state_noise > 0:  # a regularizer, like dropout: off in eval()
+            for name in STATES:
+                obs[name] = obs[name] + self.config.state_noise * draw(torch.randn, obs[name].shape, obs[name],
+                                                                       generator)
         ref = obs["state_ee"]
         actions = self.normalizers["action"](batch["actions"]).to(ref)
         rgb = batch["rgb_target"].to(ref) if self.config.use_rgb else None

@@ -208,6 +208,31 @@ def test_policy_normalizes_and_floors_std():
         policy.predict_action_chunk(make_obs(WorldDiTConfig.tiny(token_dim=48, text_dim=16)))
 
 
+def test_state_noise_perturbs_the_training_inputs_only():
+    clean = WorldDiTPolicy(CFG, make_stats())
+    randomized(clean.net)
+    noisy_policy = WorldDiTPolicy(WorldDiTConfig.tiny(token_dim=32, text_dim=16, state_noise=0.5), make_stats())
+    noisy_policy.load_state_dict(clean.state_dict())
+    batch = make_batch()
+    g = torch.Generator().manual_seed(7)
+    loss = noisy_policy.compute_loss(batch, g)["loss"]
+    # The same loss as the clean policy's on states moved by the noise it drew first (in physical units).
+    g = torch.Generator().manual_seed(7)
+    shifted = dict(batch)
+    for name in ("state_ee", "state_gripper"):
+        std = clean.normalizers[name].std
+        shifted[name] = batch[name] + 0.5 * std * torch.randn(batch[name].shape, generator=g)
+    expected = clean.compute_loss(shifted, g)["loss"]
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    unperturbed = clean.compute_loss(batch, torch.Generator().manual_seed(7))["loss"]
+    assert not torch.allclose(loss, unperturbed)
+    noisy_policy.eval()  # validation: no noise
+    assert torch.equal(noisy_policy.compute_loss(batch, torch.Generator().manual_seed(7))["loss"], unperturbed)
+    obs = make_obs()  # sampling never adds it
+    assert torch.equal(noisy_policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1)),
+                       clean.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1)))
+
+
 def test_world_objective_off_drops_rgb_path():
     cfg = WorldDiTConfig.tiny(token_dim=32, text_dim=16, use_rgb=False)
     policy = WorldDiTPolicy(cfg, make_stats())

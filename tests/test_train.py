@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from typer.testing import CliRunner
 
 import cli
 from cache_schemas import CacheError, open_cache
@@ -195,6 +196,33 @@ def test_loss_falls_and_the_run_is_written(cache_dir, tmp_path):
     assert meta["stats"]["action"]["mean"] == manifest["stats"]["action"]["mean"]
     state = load_train_state(ckpt)
     assert state["step"] == 50 and state["optimizer"]["state"]
+    # the input probe runs on the checkpoint and its cache: swapping every input moves the actions
+    out = CliRunner().invoke(cli.app, ["probe-inputs", str(ckpt), "--cache", str(cache_dir), "--windows", "16"])
+    assert out.exit_code == 0, out.output
+    rows = dict(line.rsplit(None, 1) for line in out.output.strip().splitlines())
+    assert set(rows) == {"primary camera", "wrist camera", "state", "all inputs"} and float(rows["all inputs"]) > 0
+
+
+class ActsOn:
+    """A stand-in policy whose action positions are a function of one input only."""
+
+    def __init__(self, key: str):
+        self.key = key
+
+    def predict_action_chunk(self, obs, generator=None):
+        x = obs[self.key].flatten(1).float()[:, :3]
+        return torch.cat([x, torch.zeros(len(x), 4)], 1)[:, None].repeat(1, 7, 1)
+
+
+@pytest.mark.parametrize("key,group", [("state_ee", "state"), ("wrist_tokens", "wrist camera"),
+                                       ("primary_tokens", "primary camera")])
+def test_input_probe_finds_the_input_a_policy_acts_on(cache_dir, key, group):
+    from training.probe import input_sensitivity
+
+    index = WindowIndex([open_cache(cache_dir)], Geometry())
+    s = input_sensitivity(ActsOn(key), WindowBatches(index), list(range(12)), batch_size=5)
+    assert s[group] > 0 and s[group] == pytest.approx(s["all inputs"])
+    assert all(v == 0 for g, v in s.items() if g not in (group, "all inputs")), s
 
 
 def test_only_trainable_modules_are_built(cache_dir, tmp_path):

@@ -115,7 +115,8 @@ class Trainer:
         """A fresh policy, or one whose network weights come from `source` (--init or --resume). The
         normalization statistics always come from the caches being trained on."""
         cfg, stats = self.cfg, pooled_stats(self.caches)
-        loss = dict(context_steps=cfg.context_steps, horizon=cfg.horizon, w_action=cfg.w_action, w_rgb=cfg.w_rgb)
+        loss = dict(context_steps=cfg.context_steps, horizon=cfg.horizon, w_action=cfg.w_action, w_rgb=cfg.w_rgb,
+                    state_noise=cfg.state_noise)
         if source is None:
             if cfg.model not in PRESETS:
                 raise ValueError(f"unknown network preset {cfg.model!r}; choose from {sorted(PRESETS)}")
