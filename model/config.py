@@ -36,7 +36,7 @@ class WorldDiTConfig:
     w_rgb: float = 0.001
     # training only: std of Gaussian noise added to the standardized state inputs. With few demonstrations the
     # exact eef position identifies where a demonstration was, so an unregularized network was seen to imitate
-    # from the state alone and ignore the cameras (tests/ and README: "Demo results").
+    # from the state alone and ignore the cameras (README, "Demo results").
     state_noise: float = 0.0
     use_rgb: bool = True              # world objective on/off (ablations); off drops the RGB modules
 

@@ -19,11 +19,13 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from training.data import WindowBatches
+from model.policy import STATES
+from model.worlddit import CAMERAS
+from training.checkpoint import load_checked
+from training.data import Geometry, WindowBatches, WindowIndex, open_caches
 
-OBS_KEYS = ("primary_tokens", "wrist_tokens", "text_embeds", "state_ee", "state_gripper")
-GROUPS = {"primary camera": ("primary_tokens",), "wrist camera": ("wrist_tokens",),
-          "state": ("state_ee", "state_gripper"), "all inputs": OBS_KEYS}
+OBS_KEYS = (*CAMERAS, "text_embeds", *STATES)
+GROUPS = {"primary camera": (CAMERAS[0],), "wrist camera": (CAMERAS[1],), "state": STATES, "all inputs": OBS_KEYS}
 
 
 def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], seed: int = 0,
@@ -34,15 +36,15 @@ def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], se
     pair = np.roll(np.arange(len(windows)), len(windows) // 2)
     moved = {g: 0.0 for g in GROUPS}
     label_gap = 0.0
+
+    def predict(obs):  # the same sampling noise for every prediction
+        return policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(seed))[..., :3]
+
     for lo in range(0, len(windows), batch_size):
         mine = list(range(lo, min(lo + batch_size, len(windows))))
         batch = batches.fill([windows[j] for j in mine])
         partner = batches.fill([windows[pair[j]] for j in mine])
         obs = {k: batch[k] for k in OBS_KEYS}
-
-        def predict(o):
-            return policy.predict_action_chunk(o, generator=torch.Generator().manual_seed(seed))[..., :3]
-
         base = predict(obs)
         for group, keys in GROUPS.items():
             swapped = {k: (partner[k] if k in keys else v) for k, v in obs.items()}
@@ -56,9 +58,6 @@ def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], se
 def probe_checkpoint(checkpoint, caches: Sequence, split: str = "val", windows: int = 256,
                      seed: int = 0) -> dict[str, float]:
     """input_sensitivity of a checkpoint on up to `windows` evenly spaced windows of a split of `caches`."""
-    from training.checkpoint import load_checked
-    from training.data import Geometry, WindowIndex, open_caches
-
     opened = open_caches(caches)
     policy, _ = load_checked(checkpoint, opened[0].encoders)
     policy.eval()
