@@ -130,8 +130,6 @@ def train(
     horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default 7)."),
     state_noise: Optional[float] = typer.Option(
         None, help="Std of training-time noise on the standardized state inputs (0: off)."),
-    wrist_dropout: Optional[float] = typer.Option(
-        None, help="Training-time probability that a window's wrist-camera tokens are zeroed (0: off)."),
 ) -> None:
     """Stage two: train the policy from caches alone (torchrun for several GPUs or nodes)."""
     from training import TrainConfig, train as run_training
@@ -141,7 +139,7 @@ def train(
         batch_size=batch_size, grad_accum=grad_accum, lr=lr, bf16=bf16, ema_decay=ema_decay,
         compile=compile or None, shuffle=shuffle, workers=workers, val_every=val_every, save_every=save_every,
         keep=keep, log_every=log_every, device=device, seed=seed, context_steps=context_steps, horizon=horizon,
-        state_noise=state_noise, wrist_dropout=wrist_dropout))
+        state_noise=state_noise))
 
 
 @app.command("probe-inputs")

@@ -2,7 +2,7 @@
 
 Proportional position control, orientation held, gripper pointing down (the Panda's fingers then close along
 world y, so a bowl is grasped at its rim, one finger inside, one outside). Phases: hover above the grasp point,
-descend, close, lift, carry the object onto the target (descending through a funnel as it closes in), release.
+descend, close, lift, carry the object over the target, lower it, release.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import numpy as np
 from simulator.protocol import GRIPPER_CLOSE, GRIPPER_OPEN
 
 GAIN = 10.0  # a[:3] = clip(GAIN * (target - eef), -max_speed, max_speed); OSC_POSE maps 1 to 5 cm per step
-PHASES = ("hover", "descend", "close", "lift", "carry", "release")
+PHASES = ("hover", "descend", "close", "lift", "carry", "lower", "release")
 
 
 @dataclass(frozen=True)
@@ -31,11 +31,6 @@ class GraspPlan:
     # Half the controller's range (2.5 cm per step): with 3 actions executed per replan, a policy imitating a
     # full-speed expert commits to 15 cm of motion between observations, and was seen to overshoot.
     max_speed: float = 0.5
-    # The carry descends as the object closes in on the target: at full carry height beyond this horizontal
-    # distance, at the release height within `tolerance` of it, linear in between. A carry that first stops over
-    # the target and then lowers makes "lower now" a sharp decision at one point, which a policy was seen to
-    # miss, hovering over the plate; through the funnel the height to aim for is a smooth function of position.
-    funnel_radius: float = 0.05
 
 
 class PickPlaceExpert:
@@ -68,23 +63,20 @@ class PickPlaceExpert:
         elif phase == "lift":
             goal, gripper = np.array([eef[0], eef[1], self._carry_height(obj, target)]), GRIPPER_CLOSE
         elif phase == "carry":
+            goal = eef + [object_to_target[0], object_to_target[1], 0.0]
+            goal[2] = self._carry_height(obj, target)
+            gripper = GRIPPER_CLOSE
+        elif phase == "lower":
             goal, gripper = eef + object_to_target + [0, 0, p.place_height], GRIPPER_CLOSE
-            # The carry ends on the release height alone: the plate's contact leaves a small horizontal error the
-            # arm can't close; the funnel keeps the object high until it is horizontally within `tolerance`.
-            distance = abs(goal[2] - eef[2])
-            goal[2] += self._funnel(np.linalg.norm(object_to_target[:2])) * (self._carry_height(obj, target) - goal[2])
         else:  # release
             goal, gripper = eef, GRIPPER_OPEN
         action = np.zeros(7)
         action[:3] = np.clip(GAIN * (goal - eef), -p.max_speed, p.max_speed)
         action[6] = gripper
-        self._advance(distance if phase == "carry" else float(np.linalg.norm(goal - eef)))
+        # Lowering ends on height alone: the plate's contact leaves a small horizontal error the arm can't close.
+        error = goal - eef
+        self._advance(abs(error[2]) if phase == "lower" else float(np.linalg.norm(error)))
         return action
-
-    def _funnel(self, distance: float) -> float:
-        """Fraction of the carry height kept at horizontal `distance` from the target: 1 outside the funnel."""
-        p = self.plan
-        return float(np.clip((distance - p.tolerance) / (p.funnel_radius - p.tolerance), 0.0, 1.0))
 
     def _carry_height(self, obj: np.ndarray, target: np.ndarray) -> float:
         """Eef height while carrying: hover height above the higher of where the object was grasped and the target."""

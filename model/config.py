@@ -38,9 +38,6 @@ class WorldDiTConfig:
     # exact eef position identifies where a demonstration was, so an unregularized network was seen to imitate
     # from the state alone and ignore the cameras (README, "Demo results").
     state_noise: float = 0.0
-    # training only: probability per window that the wrist camera's tokens are zeroed. The tiny demo encoder's
-    # policy was seen to ignore the primary camera entirely, the only view that shows the plate under a held bowl.
-    wrist_dropout: float = 0.0
     use_rgb: bool = True              # world objective on/off (ablations); off drops the RGB modules
 
     def __post_init__(self) -> None:

@@ -71,10 +71,6 @@ class WorldDiTPolicy(nn.Module):
             for name in STATES:
                 obs[name] = obs[name] + self.config.state_noise * draw(torch.randn, obs[name].shape, obs[name],
                                                                        generator)
-        if self.training and self.config.wrist_dropout > 0:
-            wrist = obs["wrist_tokens"]
-            keep = draw(torch.rand, (wrist.shape[0],), wrist, generator) >= self.config.wrist_dropout
-            obs["wrist_tokens"] = wrist * keep.to(wrist).view(-1, *([1] * (wrist.dim() - 1)))
         ref = obs["state_ee"]
         actions = self.normalizers["action"](batch["actions"]).to(ref)
         rgb = batch["rgb_target"].to(ref) if self.config.use_rgb else None

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from demos.expert import PHASES, GraspPlan, PickPlaceExpert
+from demos.expert import GraspPlan, PickPlaceExpert
 from demos.record import DemoDataConfig, noise_seed, pick_and_place_objects, rollout, write_task_file
 from pipeline.libero_hdf5 import LiberoFile
 from simulator import LiberoEnv, frames_from_obs, state_from_obs
@@ -24,32 +24,6 @@ def test_expert_succeeds_without_rendering_and_runs_on_after_success():
     assert result.success and result.steps <= env.max_steps and result.demo is None
     assert result.length == result.steps
     assert longer.success and (longer.steps, longer.length) == (result.steps, result.steps + 5)
-
-
-def test_carry_descends_through_a_funnel_onto_the_target():
-    """The held object keeps its carry height far from the target, descends continuously as it closes in, and
-    the phase hands over to the release once it is at the release height (no separate "stop, then lower")."""
-    plan = GraspPlan()
-    plate = np.array([0.0, 0.0, 0.90])
-
-    def carrying(offset_x, height):
-        """An expert mid-carry with the bowl held `height` above the plate, `offset_x` short of it."""
-        expert = PickPlaceExpert("bowl", "plate", plan)
-        expert.phase_index, expert.grasp_z = PHASES.index("carry"), float(plate[2])
-        bowl = plate + [-offset_x, 0.0, height]
-        obs = {"robot0_eef_pos": bowl + [0, 0, plan.grasp_height], "bowl_pos": bowl, "plate_pos": plate}
-        return expert, expert.act(obs)
-
-    carry_height = plan.hover_height  # of the object above the grasp height (here the plate's)
-    _, far = carrying(2 * plan.funnel_radius, carry_height)
-    assert far[0] == plan.max_speed and abs(far[2]) < 1e-9  # level flight at full speed
-    descents = [carrying(d, carry_height)[1][2] for d in np.linspace(plan.funnel_radius, 0.0, 9)]
-    assert all(b <= a for a, b in zip(descents, descents[1:])) and descents[0] > -1e-9
-    assert descents[-1] == -plan.max_speed  # over the target: straight down to the release height
-    expert, _ = carrying(0.0, carry_height)
-    assert expert.phase == "carry"
-    expert, arrived = carrying(0.0, plan.place_height)
-    assert expert.phase == "release" and np.allclose(arrived[:3], 0.0)
 
 
 def test_noise_is_executed_and_reproducible():

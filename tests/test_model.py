@@ -233,26 +233,6 @@ def test_state_noise_perturbs_the_training_inputs_only():
                        clean.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1)))
 
 
-def test_wrist_dropout_zeroes_the_wrist_tokens_of_drawn_windows_in_training_only():
-    clean = WorldDiTPolicy(CFG, make_stats())
-    randomized(clean.net)
-    dropping = WorldDiTPolicy(WorldDiTConfig.tiny(token_dim=32, text_dim=16, wrist_dropout=0.5), make_stats())
-    dropping.load_state_dict(clean.state_dict())
-    batch = make_batch()
-    g = torch.Generator().manual_seed(2)
-    loss = dropping.compute_loss(batch, g)["loss"]
-    # The same loss as the clean policy's on a batch whose wrist tokens are zero where the first draw fell < p.
-    g = torch.Generator().manual_seed(2)
-    dropped = torch.rand(batch["wrist_tokens"].shape[0], generator=g) < 0.5
-    assert 0 < dropped.sum() < len(dropped)  # this seed drops some windows and keeps others
-    zeroed = dict(batch, wrist_tokens=torch.where(dropped.view(-1, 1, 1, 1), 0, batch["wrist_tokens"]))
-    torch.testing.assert_close(loss, clean.compute_loss(zeroed, g)["loss"], rtol=1e-5, atol=1e-6)
-    unperturbed = clean.compute_loss(batch, torch.Generator().manual_seed(2))["loss"]
-    assert not torch.allclose(loss, unperturbed)
-    dropping.eval()
-    assert torch.equal(dropping.compute_loss(batch, torch.Generator().manual_seed(2))["loss"], unperturbed)
-
-
 def test_world_objective_off_drops_rgb_path():
     cfg = WorldDiTConfig.tiny(token_dim=32, text_dim=16, use_rgb=False)
     policy = WorldDiTPolicy(cfg, make_stats())

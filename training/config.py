@@ -41,7 +41,6 @@ class TrainConfig:
     w_action: float = 0.1
     w_rgb: float = 0.001
     state_noise: float = 0.0              # std of noise on the standardized state inputs (model.config)
-    wrist_dropout: float = 0.0            # probability a window's wrist-camera tokens are zeroed (model.config)
     context_steps: int = 3
     horizon: int = 7
     # data
@@ -87,7 +86,7 @@ class TrainConfig:
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.
 RESUME_FIELDS = ("model", "batch_size", "grad_accum", "lr", "weight_decay", "betas", "warmup_epochs",
                  "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb",
-                 "state_noise", "wrist_dropout", "context_steps", "horizon", "shuffle", "shuffle_episodes", "seed", "epochs",
+                 "state_noise", "context_steps", "horizon", "shuffle", "shuffle_episodes", "seed", "epochs",
                  "max_steps")
 
 PRESETS = {

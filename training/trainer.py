@@ -116,7 +116,7 @@ class Trainer:
         normalization statistics always come from the caches being trained on."""
         cfg, stats = self.cfg, pooled_stats(self.caches)
         loss = dict(context_steps=cfg.context_steps, horizon=cfg.horizon, w_action=cfg.w_action, w_rgb=cfg.w_rgb,
-                    state_noise=cfg.state_noise, wrist_dropout=cfg.wrist_dropout)
+                    state_noise=cfg.state_noise)
         if source is None:
             if cfg.model not in PRESETS:
                 raise ValueError(f"unknown network preset {cfg.model!r}; choose from {sorted(PRESETS)}")
