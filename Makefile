@@ -62,13 +62,15 @@ DEMO_BATCH      ?= 32
 DEMO_EVAL_ENVS  ?= 2
 DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
+# Held-out evaluation: the last DEMO_HELDOUT of a task's 50 init states, none of them demonstrated.
+DEMO_HELDOUT_FIRST = $(shell echo $$((50 - $(DEMO_HELDOUT))))
 DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
                   --text-encoder $(DEMO)/encoders/text
 DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
                   --num-envs $(DEMO_EVAL_ENVS) --video --resume
 
 demo:
-	@test $$(($(DEMO_EPISODES)+$(DEMO_HELDOUT))) -le 50 || \
+	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
 	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations, clean and with noise $(DEMO_NOISE) (seeds $(DEMO_NOISE_SEEDS); init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
@@ -87,8 +89,8 @@ demo:
 	$(WORLDDIT) train --cache $(DEMO)/cache_clean $(foreach s,$(DEMO_NOISE_SEEDS),--cache $(DEMO)/cache_noise$(s)) \
 	    --out $(DEMO)/run --preset demo \
 	    --max-steps $(DEMO_STEPS) --batch-size $(DEMO_BATCH) --resume
-	@echo "== 5/6 stage three: held-out init states $$((50-$(DEMO_HELDOUT)))..49"
-	$(DEMO_EVAL) --first-init $$((50-$(DEMO_HELDOUT))) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
+	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
+	$(DEMO_EVAL) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
 	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
 	$(DEMO_EVAL) --first-init 0 --episodes-per-task $(DEMO_SEEN) --out $(DEMO)/eval_seen
 	@echo "videos: $(DEMO)/eval_heldout/videos/"
