@@ -63,7 +63,7 @@ DEMO_EVAL_ENVS  ?= 2
 DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
 # Held-out evaluation: the last DEMO_HELDOUT of a task's 50 init states, none of them demonstrated.
-DEMO_HELDOUT_FIRST = $(shell echo $$((50 - $(DEMO_HELDOUT))))
+DEMO_HELDOUT_FIRST := $(shell echo $$((50 - $(DEMO_HELDOUT))))
 DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
                   --text-encoder $(DEMO)/encoders/text
 DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
