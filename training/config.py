@@ -92,9 +92,9 @@ RESUME_FIELDS = ("model", "batch_size", "grad_accum", "lr", "weight_decay", "bet
 PRESETS = {
     "tiny": TrainConfig(model="tiny", epochs=4, batch_size=4, lr=1e-3, warmup_steps=2, workers=0, log_every=1,
                         val_every=20, save_every=20, val_batches=4),
-    # The CPU demo (make demo): one task's scripted demonstrations, 6000 steps of the demo network on two cores.
+    # The CPU demo (make demo): one task's scripted demonstrations, 12000 steps of the demo network on two cores.
     # State noise: without it the policy imitated from the eef state alone and failed on new init states.
-    "demo": TrainConfig(model="demo", max_steps=6000, batch_size=32, lr=1e-3, warmup_steps=2, workers=0,
+    "demo": TrainConfig(model="demo", max_steps=12000, batch_size=32, lr=1e-3, warmup_steps=2, workers=0,
                         state_noise=0.5, log_every=50, val_every=500, save_every=1000, val_batches=4),
     "paper": TrainConfig(model="paper", epochs=30, batch_size=40, grad_accum=2, lr=1e-4, warmup_epochs=1.0,
                          workers=8, log_every=20, val_every=2000, save_every=2000),
