@@ -57,8 +57,9 @@ DEMO_EPISODES   ?= 40
 DEMO_NOISE      ?= 0.2
 DEMO_NOISE_SEEDS ?= 0
 DEMO_MAE_STEPS  ?= 1200
-DEMO_STEPS      ?= 12000
-DEMO_BATCH      ?= 32
+# Training length and batch: empty keeps the `demo` training preset's (training/config.py), the one place they are set.
+DEMO_STEPS      ?=
+DEMO_BATCH      ?=
 DEMO_EVAL_ENVS  ?= 2
 DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
@@ -88,7 +89,7 @@ demo:
 	@echo "== 4/6 stage two: train"
 	$(WORLDDIT) train --cache $(DEMO)/cache_clean $(foreach s,$(DEMO_NOISE_SEEDS),--cache $(DEMO)/cache_noise$(s)) \
 	    --out $(DEMO)/run --preset demo \
-	    --max-steps $(DEMO_STEPS) --batch-size $(DEMO_BATCH) --resume
+	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
 	$(DEMO_EVAL) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
 	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
