@@ -65,14 +65,15 @@ def tiny_encoders(out: Path = typer.Argument(..., help="Directory for image.safe
 
 @app.command("pretrain-encoder")
 def pretrain_encoder(
-    raw_dir: Path = typer.Argument(..., help="Directory of *_demo.hdf5 files whose frames to learn from."),
+    sources: list[Path] = typer.Argument(..., help="Directories of *_demo.hdf5 and/or *_frames.hdf5 files "
+                                          "(worlddit demo-frames) whose frames to learn from."),
     out: Path = typer.Option(..., help="Encoder weights to write (safetensors, timm layout)."),
     encoder: str = typer.Option("vit_micro_patch16_224", help="timm ViT name (patch 16, 224)."),
     steps: int = typer.Option(3000),
     batch_size: int = typer.Option(64),
     lr: float = typer.Option(1e-3),
     mask_ratio: float = typer.Option(0.75),
-    frame_stride: int = typer.Option(2, help="Use every n-th frame of every demo."),
+    frame_stride: int = typer.Option(2, help="Use every n-th frame of every demo (frames files: all)."),
     device: str = typer.Option("auto"),
     seed: int = typer.Option(0),
 ) -> None:
@@ -80,7 +81,7 @@ def pretrain_encoder(
     from pipeline.mae_pretrain import MAEConfig
     from pipeline.mae_pretrain import pretrain_encoder as run
 
-    run(MAEConfig(raw_dir=raw_dir, out=out, encoder=encoder, steps=steps, batch_size=batch_size, lr=lr,
+    run(MAEConfig(sources=sources, out=out, encoder=encoder, steps=steps, batch_size=batch_size, lr=lr,
                   mask_ratio=mask_ratio, frame_stride=frame_stride, device=device, seed=seed))
 
 
@@ -207,6 +208,23 @@ def demo_data(
     record_demos(DemoDataConfig(suite=suite, out=out, tasks=_ints(tasks), episodes=episodes, first_init=first_init,
                                 workers=workers, noise=noise, seed=seed,
                                 steps_after_success=steps_after_success))
+
+
+@app.command("demo-frames")
+def demo_frames(
+    suite: str = typer.Option(..., help="LIBERO suite, e.g. libero_spatial."),
+    out: Path = typer.Option(..., help="Directory for the `<TASK_NAME>_frames.hdf5` files (one per task)."),
+    tasks: str = typer.Option("0", help="Comma-separated task indices within the suite."),
+    episodes: int = typer.Option(40, help="Init states per task."),
+    first_init: int = typer.Option(0, help="First init state; episodes use consecutive init states."),
+    stride: int = typer.Option(4, help="Render every n-th state of each expert run."),
+    workers: int = typer.Option(1, help="Processes that split the init states."),
+) -> None:
+    """Render camera frames of the clean scripted expert (no demonstrations) for `worlddit pretrain-encoder`."""
+    from demos.frames import DemoFramesConfig, record_frames
+
+    record_frames(DemoFramesConfig(suite=suite, out=out, tasks=_ints(tasks), episodes=episodes,
+                                   first_init=first_init, stride=stride, workers=workers))
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ class Rollout:
     steps: int  # up to and including the step that succeeded (all steps when it did not)
     length: int  # steps executed: `steps` plus those after success
     demo: RawDemo | None  # only when recorded (rendered env)
+    sim_states: list[np.ndarray] = field(default_factory=list)  # every `state_stride`-th state, when asked
 
 
 def pick_and_place_objects(env: LiberoEnv) -> tuple[str, str]:
@@ -65,13 +66,15 @@ def noise_seed(seed: int, task_index: int, init_index: int) -> list[int]:
 
 
 def rollout(env: LiberoEnv, init_index: int, plan: GraspPlan, *, noise: float = 0.0, seed=0,
-            max_steps: int | None = None, steps_after_success: int = 0) -> Rollout:
+            max_steps: int | None = None, steps_after_success: int = 0, state_stride: int = 0) -> Rollout:
     """Run the expert from init state `init_index` until success (then `steps_after_success` more) or
-    `max_steps`; with a rendering env, also record the episode. `steps` counts the steps up to success."""
+    `max_steps`; with a rendering env, also record the episode; with `state_stride`, keep the MuJoCo state
+    before every `state_stride`-th action. `steps` counts the steps up to success."""
     obs = env.reset(init_index)
     expert = PickPlaceExpert(*pick_and_place_objects(env), plan)
     rng = np.random.default_rng(seed)
     steps: list[tuple[dict, np.ndarray, np.ndarray]] = []  # (obs_t, sim state_t, clean action_t)
+    sim_states: list[np.ndarray] = []
     rewards, success_at, steps_left = [], None, max_steps or env.max_steps
     while steps_left > 0:
         action = expert.act(obs)
@@ -80,13 +83,16 @@ def rollout(env: LiberoEnv, init_index: int, plan: GraspPlan, *, noise: float = 
             executed[:3] = np.clip(action[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)
         if env.render:
             steps.append((obs, env.sim_state(), action))
+        if state_stride and len(rewards) % state_stride == 0:
+            sim_states.append(env.sim_state())
         obs, reward, done, _ = env.step(executed)
         rewards.append(reward)
         steps_left -= 1
         if done and success_at is None:
             success_at, steps_left = len(rewards), steps_after_success
     demo = _raw_demo(env, steps, rewards) if env.render else None
-    return Rollout(success=success_at is not None, steps=success_at or len(rewards), length=len(rewards), demo=demo)
+    return Rollout(success=success_at is not None, steps=success_at or len(rewards), length=len(rewards), demo=demo,
+                   sim_states=sim_states)
 
 
 def _raw_demo(env: LiberoEnv, steps, rewards) -> RawDemo:
@@ -165,6 +171,16 @@ def _load_episode(path: Path) -> tuple[EpisodeResult, RawDemo | None]:
     return result, demo
 
 
+def find_plan(probe_env: LiberoEnv, init_index: int, **kwargs) -> tuple[float | None, int, Rollout | None]:
+    """The first grasp offset with which the expert succeeds from `init_index` (non-rendered tries):
+    (offset or None, tries, the successful rollout or None). kwargs go to `rollout`."""
+    for tries, offset in enumerate(GRASP_OFFSETS_Y, start=1):
+        result = rollout(probe_env, init_index, GraspPlan(grasp_offset_y=offset), **kwargs)
+        if result.success:
+            return offset, tries, result
+    return None, len(GRASP_OFFSETS_Y), None
+
+
 def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list[int]) -> list[EpisodeResult]:
     """Worker: probe and record a run of init states of one task, each saved as it finishes; init states
     already saved by an earlier (interrupted) run are skipped."""
@@ -176,12 +192,7 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
         for init_index in todo:
             noise = dict(noise=cfg.noise, seed=noise_seed(cfg.seed, task_index, init_index))
             t0 = time.perf_counter()
-            chosen, tries = None, 0
-            for offset in GRASP_OFFSETS_Y:
-                tries += 1
-                if rollout(probe_env, init_index, GraspPlan(grasp_offset_y=offset), **noise).success:
-                    chosen = offset
-                    break
+            chosen, tries, _ = find_plan(probe_env, init_index, **noise)
             t1 = time.perf_counter()
             recorded = None
             if chosen is not None:
@@ -200,7 +211,7 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
     return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
 
 
-def _split(items: list[int], parts: int) -> list[list[int]]:
+def split_evenly(items: list[int], parts: int) -> list[list[int]]:
     return [chunk.tolist() for chunk in np.array_split(np.array(items, dtype=int), parts) if len(chunk)]
 
 
@@ -221,7 +232,7 @@ def record_demos(cfg: DemoDataConfig) -> dict:
     settings_file.parent.mkdir(parents=True, exist_ok=True)
     settings_file.write_text(json.dumps(settings))
     jobs = [(cfg, t, chunk) for t in cfg.tasks
-            for chunk in _split(init_indices, max(1, cfg.workers))]
+            for chunk in split_evenly(init_indices, max(1, cfg.workers))]
     if cfg.workers > 1:
         # spawn, not fork: each worker opens its own MuJoCo/EGL context.
         with mp.get_context("spawn").Pool(cfg.workers) as pool:

@@ -204,3 +204,43 @@ def find_task_files(raw_dir: Path) -> list[Path]:
     if not files:
         raise FileNotFoundError(f"{raw_dir}: no *_demo.hdf5 files (expected one raw LIBERO file per task)")
     return files
+
+
+# ---- frames files: camera frames without demonstrations (`worlddit demo-frames`), for encoder pretraining ----
+FRAMES_SUFFIX = "_frames.hdf5"
+FRAME_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
+
+
+def write_frames_file(path: Path, frames: dict[str, np.ndarray], *, image_convention: str, attrs: dict) -> None:
+    """`<TASK_NAME>_frames.hdf5`: root datasets `agentview_rgb`, `eye_in_hand_rgb` (N, H, W, 3) uint8, named
+    and oriented as in the raw task files; `attrs` (JSON-serializable) describe where the frames came from."""
+    path = Path(path)
+    if not path.name.endswith(FRAMES_SUFFIX):
+        raise ValueError(f"{path}: a frames file's name ends with {FRAMES_SUFFIX}")
+    tmp = path.with_name(path.name + ".partial")
+    with h5py.File(tmp, "w") as f:
+        for key in FRAME_KEYS:
+            f.create_dataset(key, data=np.asarray(frames[key], np.uint8), chunks=(1, *frames[key].shape[1:]))
+        f.attrs.update({"macros_image_convention": image_convention, "info": json.dumps(attrs)})
+    tmp.replace(path)
+
+
+def read_frames_file(path: Path) -> tuple[dict[str, np.ndarray], str]:
+    """({key: (N, H, W, 3) uint8}, image convention) of a frames file, validated."""
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in FRAME_KEYS if k not in f]
+            if missing:
+                raise LiberoFormatError(f"{path}: missing datasets {missing} (expected {list(FRAME_KEYS)})")
+            frames = {k: f[k][()] for k in FRAME_KEYS}
+            convention = _decode(f.attrs.get("macros_image_convention", ""))
+    except OSError as e:
+        raise LiberoFormatError(f"{path}: cannot be read as HDF5 ({e})") from e
+    for key, x in frames.items():
+        if x.dtype != np.uint8 or x.ndim != 4 or x.shape[-1] != 3 or not len(x):
+            raise LiberoFormatError(f"{path}: {key}: {x.dtype} {x.shape}, expected (N, H, W, 3) uint8, N > 0")
+    if len({len(x) for x in frames.values()}) > 1:
+        raise LiberoFormatError(f"{path}: cameras of different lengths {[len(x) for x in frames.values()]}")
+    if convention not in ("opengl", "opencv"):
+        raise LiberoFormatError(f"{path}: attrs['macros_image_convention'] {convention!r}: opengl or opencv")
+    return frames, convention

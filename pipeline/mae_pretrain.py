@@ -21,14 +21,14 @@ from torch import nn
 from tqdm import tqdm
 
 from pipeline.encoders import resolve_device
-from pipeline.libero_hdf5 import LiberoFile, find_task_files
+from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, read_frames_file
 from pipeline.preprocess import TARGET_PATCH_DIM, normalize_patches, patchify, preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
 
 
 @dataclass
 class MAEConfig:
-    raw_dir: Path
+    sources: list[Path]           # directories of raw task files (*_demo.hdf5) and/or frames files (*_frames.hdf5)
     out: Path                     # the encoder's safetensors file
     encoder: str = TINY_VIT       # any timm ViT with patch 16 at 224
     steps: int = 3000
@@ -40,7 +40,7 @@ class MAEConfig:
     decoder_dim: int = 64
     decoder_depth: int = 2
     decoder_heads: int = 2
-    frame_stride: int = 2         # every n-th frame of every demo, both cameras
+    frame_stride: int = 2         # every n-th frame of every demo, both cameras (frames files: all their frames)
     seed: int = 0
     device: str = "auto"
 
@@ -84,15 +84,25 @@ class MaskedAutoencoder(nn.Module):
         return ((pred - target) ** 2).mean(-1)[masked].mean()
 
 
-def load_frames(raw_dir: Path, stride: int) -> torch.Tensor:
-    """Every `stride`-th frame of every demo, both cameras, preprocessed once: (N, 3, 224, 224) float16."""
+def load_frames(sources: list[Path], stride: int) -> torch.Tensor:
+    """Both cameras' frames, preprocessed once: (N, 3, 224, 224) float16. From each source directory, every
+    `stride`-th frame of every demo of its `*_demo.hdf5` files and every frame of its `*_frames.hdf5` files
+    (`worlddit demo-frames`, already rendered at a stride)."""
     out = []
-    files = [LiberoFile(p) for p in find_task_files(raw_dir)]
-    for f in tqdm(files, desc="loading frames", unit="file"):
-        for key in f.demo_keys:
-            demo = f.load(key, keys=("agentview_rgb", "eye_in_hand_rgb"))
-            for frames in (demo.agentview_rgb[::stride], demo.eye_in_hand_rgb[::stride]):
-                out.append(preprocess_frames(frames, f.image_convention).to(torch.float16))
+    for source in map(Path, sources):
+        demo_files, frame_files = sorted(source.glob("*_demo.hdf5")), sorted(source.glob(f"*{FRAMES_SUFFIX}"))
+        if not demo_files and not frame_files:
+            raise FileNotFoundError(f"{source}: no *_demo.hdf5 or *{FRAMES_SUFFIX} files to pretrain on")
+        for path in tqdm(frame_files, desc=f"loading frames of {source}", unit="file", disable=not frame_files):
+            frames, convention = read_frames_file(path)
+            out += [preprocess_frames(frames[key][i:i + 256], convention).to(torch.float16)  # bounded float32
+                    for key in FRAME_KEYS for i in range(0, len(frames[key]), 256)]
+        for f in tqdm([LiberoFile(p) for p in demo_files], desc=f"loading demos of {source}", unit="file",
+                      disable=not demo_files):
+            for key in f.demo_keys:
+                demo = f.load(key, keys=FRAME_KEYS)
+                for frames in (demo.agentview_rgb[::stride], demo.eye_in_hand_rgb[::stride]):
+                    out.append(preprocess_frames(frames, f.image_convention).to(torch.float16))
     return torch.cat(out)
 
 
@@ -102,7 +112,7 @@ def pretrain_encoder(cfg: MAEConfig) -> Path:
 
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
-    images = load_frames(cfg.raw_dir, cfg.frame_stride)
+    images = load_frames(cfg.sources, cfg.frame_stride)
     encoder = timm.create_model(cfg.encoder, pretrained=False, num_classes=0)
     mae = MaskedAutoencoder(encoder, cfg.decoder_dim, cfg.decoder_depth, cfg.decoder_heads).to(device)
     decay = [p for n, p in mae.named_parameters() if p.ndim >= 2 and "pos" not in n and "token" not in n]
@@ -130,7 +140,7 @@ def pretrain_encoder(cfg: MAEConfig) -> Path:
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     save_file({k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}, str(tmp))
     os.replace(tmp, out)
-    summary = {**{k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+    summary = {**json.loads(json.dumps(asdict(cfg), default=str)),
                "frames": len(images), "first_loss": float(np.mean(losses[:20])),
                "final_loss": float(np.mean(losses[-20:])), "seconds": round(time.perf_counter() - start, 1)}
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1))

@@ -47,6 +47,7 @@ class LiberoEnv:
         self.render = render
         self.env_kwargs = env_kwargs(self.task, camera_size, render)
         self._env = ControlEnv(**self.env_kwargs)
+        self._was_reset = False
 
     @property
     def max_steps(self) -> int:
@@ -64,6 +65,7 @@ class LiberoEnv:
             raise IndexError(f"init_index {init_index} outside 0..{len(self.init_states) - 1}")
         self._env.seed(ENV_SEED)
         self._env.reset()
+        self._was_reset = True
         obs = self._env.set_init_state(self.init_states[init_index])
         for _ in range(SETTLE_STEPS):
             obs, _, _, _ = self._env.step(np.array(SETTLE_ACTION))
@@ -72,6 +74,14 @@ class LiberoEnv:
     def step(self, action) -> tuple[dict, float, bool, dict]:
         """One control step; `done` is True when the task's goal holds (LIBERO's success)."""
         return self._env.step(np.asarray(action, dtype=np.float64))
+
+    def observe(self, sim_state: np.ndarray) -> dict:
+        """The observation of MuJoCo state `sim_state` (another env's `sim_state()` of the same task), without
+        stepping: frames of a non-rendering rollout are rendered here from its states. An env never reset is
+        reset first: its scene was seen to render differently (2 grey levels on average)."""
+        if not self._was_reset:
+            self.reset(0)
+        return self._env.regenerate_obs_from_state(sim_state)
 
     def sim_state(self) -> np.ndarray:
         """Flattened MuJoCo state (LIBERO's `states` row)."""

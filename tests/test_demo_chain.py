@@ -1,5 +1,6 @@
-"""The three stages together on real simulator data (issue 6, shortened for CI): scripted demonstrations
-recorded in LIBERO, stage one with tiny encoders, a few training steps, one short closed-loop episode. Also the
+"""The three stages together on real simulator data (issue 6, make demo shortened for CI): scripted
+demonstrations recorded in LIBERO, clean expert frames and a tiny MAE encoder pretrained on them, stage one,
+a few training steps, one short closed-loop episode. Also the
 live-vs-recorded agreement: what stage three builds from a live observation equals what stage one cached from
 the HDF5 recorded at the same simulator state."""
 
@@ -14,6 +15,7 @@ from typer.testing import CliRunner
 from cache_schemas import open_cache
 from cli import app
 from pipeline.encoders import load_image_encoder
+from pipeline.libero_hdf5 import FRAMES_SUFFIX, read_frames_file
 from pipeline.preprocess import preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, state_from_obs
@@ -31,10 +33,15 @@ def invoke(*args):
 
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory, tiny_encoders):
+    """make demo's chain, each stage shortened: demonstrations, expert frames, MAE, cache, train, eval."""
     root = tmp_path_factory.mktemp("chain")
-    enc = ["--image-encoder", TINY_VIT, "--image-weights", tiny_encoders["image"], "--text-encoder",
-           tiny_encoders["text"]]
     invoke("demo-data", "--suite", SUITE, "--tasks", "0", "--episodes", 2, "--out", root / "raw")
+    invoke("demo-frames", "--suite", SUITE, "--tasks", "0", "--episodes", 1, "--first-init", 5, "--stride", 50,
+           "--out", root / "frames")
+    invoke("pretrain-encoder", root / "frames", "--out", root / "mae.safetensors", "--steps", 2, "--batch-size", 4,
+           "--device", "cpu")
+    enc = ["--image-encoder", TINY_VIT, "--image-weights", root / "mae.safetensors", "--text-encoder",
+           tiny_encoders["text"]]
     invoke("cache", root / "raw", "--suite", SUITE, "--out", root / "cache", *enc, "--device", "cpu",
            "--dtype", "float32", "--val-fraction", "0")
     invoke("train", "--cache", root / "cache", "--out", root / "run", "--preset", "tiny", "--max-steps", 4,
@@ -56,12 +63,27 @@ def test_three_stages_run_together(chain):
     assert list((root / "eval").rglob("*.mp4"))
 
 
-def test_live_observation_equals_what_stage_one_cached(chain, tiny_encoders):
+def test_expert_frames_pretrain_the_encoder_the_cache_records(chain):
+    root, _ = chain
+    (frames_file,) = (root / "frames").glob(f"*{FRAMES_SUFFIX}")
+    frames, convention = read_frames_file(frames_file)
+    n = len(frames["agentview_rgb"])
+    assert convention == IMAGE_CONVENTION and 2 <= n <= 5  # ceil(steps / 50) of a successful run: 51..220 steps
+    assert frames["eye_in_hand_rgb"].shape == (n, 128, 128, 3)
+    assert len({frame.tobytes() for frame in frames["agentview_rgb"]}) == n  # the arm moved between them
+    mae = json.loads((root / "mae.json").read_text())
+    assert mae["frames"] == 2 * n
+    image = open_cache(root / "cache").manifest["encoders"]["image"]
+    assert image["source"] == "file" and image["checksum"] == load_image_encoder(
+        TINY_VIT, weights=root / "mae.safetensors").identity["checksum"]
+
+
+def test_live_observation_equals_what_stage_one_cached(chain):
     """Init state 0 was recorded as demo_0: the evaluator's first frame and state, encoded live, equal the
     cached frame 0 (same preprocessing module, same encoder, same state function)."""
     root, _ = chain
     cache = open_cache(root / "cache")
-    encoder = load_image_encoder(TINY_VIT, weights=tiny_encoders["image"], dtype="float32")
+    encoder = load_image_encoder(TINY_VIT, weights=root / "mae.safetensors", dtype="float32")
     with LiberoEnv(SUITE, 0) as env:
         obs = env.reset(0)
     frames, state = frames_from_obs(obs), state_from_obs(obs)

@@ -111,3 +111,24 @@ def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, 
     np.testing.assert_array_equal(loaded.agentview_rgb, demo.agentview_rgb)
     # A rerun finds init state 7 done: no simulator is built, the saved result comes back.
     assert _record_init_states(DemoDataConfig("libero_spatial", tmp_path), 0, [7]) == [result]
+
+
+def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_frames(recorded):
+    """demo-frames renders states of a non-rendering run in a second env. robosuite samples a stepped env's
+    cameras inside the control step, `observe` at its end, so the frames may differ by a fraction of one step's
+    motion (measured over 24 noisy steps: 0.15 to 0.29 of the change between consecutive recorded frames)."""
+    _, demo = recorded  # init 3, noise 0.3, 4 steps
+
+    def diff(a, b):
+        return np.abs(a.astype(int) - b.astype(int)).mean()
+
+    with LiberoEnv("libero_spatial", 0, render=False) as probe, LiberoEnv("libero_spatial", 0) as renderer:
+        run = rollout(probe, 3, GraspPlan(), noise=0.3, seed=noise_seed(0, 0, 3), max_steps=4, state_stride=3)
+        assert len(run.sim_states) == 2  # before steps 0 and 3
+        first, fourth = (frames_from_obs(renderer.observe(state)) for state in run.sim_states)
+    assert diff(first["primary"], demo.agentview_rgb[0]) < 0.05  # at rest after settling: ~0.004
+    for view, key in (("primary", "agentview_rgb"), ("wrist", "eye_in_hand_rgb")):
+        recorded_frames = getattr(demo, key)
+        one_step = diff(recorded_frames[3], recorded_frames[2])
+        assert diff(fourth[view], recorded_frames[3]) < 0.4 * one_step, view
+

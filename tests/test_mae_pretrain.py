@@ -1,14 +1,20 @@
-"""MAE pretraining of the small image encoder: masking arithmetic, learning, and a loadable weights file."""
+"""MAE pretraining of the small image encoder: masking arithmetic, learning, its frame sources (raw demos and
+frames files), and a loadable weights file."""
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 import timm
 import torch
 from typer.testing import CliRunner
 
 from cli import app
 from pipeline.encoders import load_image_encoder
-from pipeline.mae_pretrain import MaskedAutoencoder
+from pipeline.libero_hdf5 import (
+    FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, LiberoFormatError, find_task_files, read_frames_file, write_frames_file,
+)
+from pipeline.mae_pretrain import MaskedAutoencoder, load_frames
 from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import TINY_VIT
 
@@ -38,3 +44,28 @@ def test_pretrain_encoder_writes_weights_the_cache_can_load(tmp_path):
     assert encoder.identity["source"] == "file"
     assert encoder.identity["checksum"] != load_image_encoder(TINY_VIT, random=True).identity["checksum"]
     assert (tmp_path / "mae.json").is_file()
+
+
+def test_frames_files_are_read_like_the_demos_they_hold_and_sources_add_up(tmp_path):
+    raw = make_raw_suite(tmp_path / "raw", [[12]])
+    demo = LiberoFile(find_task_files(raw)[0]).load("demo_0", keys=FRAME_KEYS)
+    frames_dir = tmp_path / "frames"
+    frames_dir.mkdir()
+    # every 2nd raw frame, as `worlddit demo-frames --stride 2` would render it: the same images must come out
+    write_frames_file(frames_dir / f"task{FRAMES_SUFFIX}", {k: getattr(demo, k)[::2] for k in FRAME_KEYS},
+                      image_convention="opengl", attrs={"stride": 2})
+    from_demos, from_frames = load_frames([raw], stride=2), load_frames([frames_dir], stride=2)
+    assert from_demos.shape == (12, 3, 224, 224)  # 6 frames x 2 cameras
+    torch.testing.assert_close(from_frames, from_demos, rtol=0, atol=0)
+    assert len(load_frames([raw, frames_dir], stride=3)) == 8 + 12
+    with pytest.raises(FileNotFoundError, match="no \\*_demo.hdf5 or \\*_frames.hdf5"):
+        load_frames([tmp_path], stride=2)
+
+
+def test_a_frames_file_with_cameras_of_different_lengths_is_refused(tmp_path):
+    frame = np.zeros((1, 8, 8, 3), np.uint8)
+    path = tmp_path / f"task{FRAMES_SUFFIX}"
+    write_frames_file(path, {"agentview_rgb": np.repeat(frame, 3, 0), "eye_in_hand_rgb": np.repeat(frame, 2, 0)},
+                      image_convention="opengl", attrs={})
+    with pytest.raises(LiberoFormatError, match="different lengths"):
+        read_frames_file(path)

@@ -1,0 +1,91 @@
+"""`worlddit demo-frames`: camera frames of the clean scripted expert, for pretraining the demo's image encoder.
+
+An encoder learns from frames alone, without actions, so no demonstration is recorded: the expert runs in a
+non-rendering environment (about 15 ms per step), its grasp offset found as the recorder finds it, and every
+`stride`-th MuJoCo state of the successful run is rendered by a second environment set to that state (about
+0.2 s per frame pair), instead of rendering every step. One `<TASK_NAME>_frames.hdf5` per task.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from demos.record import find_plan, split_evenly
+from pipeline.libero_hdf5 import FRAMES_SUFFIX, write_frames_file
+from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
+from simulator.protocol import INIT_STATES_PER_TASK
+
+
+@dataclass
+class DemoFramesConfig:
+    suite: str
+    out: Path
+    tasks: list[int] = field(default_factory=lambda: [0])
+    episodes: int = 40  # per task: init states first_init .. first_init + episodes - 1
+    first_init: int = 0
+    stride: int = 4  # render every n-th state of each run
+    workers: int = 1
+    steps_after_success: int = 10  # as the recorder: the release is in the frames too
+
+
+def _render_init_states(cfg: DemoFramesConfig, task_index: int, init_indices: list[int]) -> list[dict]:
+    """Worker: per init state, {"init_index", "agentview_rgb", "eye_in_hand_rgb"} (empty when the expert failed)."""
+    out = []
+    with LiberoEnv(cfg.suite, task_index, render=False) as probe_env, LiberoEnv(cfg.suite, task_index) as renderer:
+        for init_index in init_indices:
+            t0 = time.perf_counter()
+            offset, tries, run = find_plan(probe_env, init_index, steps_after_success=cfg.steps_after_success,
+                                           state_stride=cfg.stride)
+            t1 = time.perf_counter()
+            frames = [frames_from_obs(renderer.observe(state)) for state in (run.sim_states if run else [])]
+            out.append({"init_index": init_index,
+                        "agentview_rgb": [f["primary"] for f in frames], "eye_in_hand_rgb": [f["wrist"] for f in frames]})
+            print(f"[demo-frames] task {task_index} init {init_index}: "
+                  f"{len(frames) if run else 'expert FAILED, no'} frame pairs (offset {offset}, {tries} tries, "
+                  f"{t1 - t0:.1f}s probe + {time.perf_counter() - t1:.1f}s render)", flush=True)
+    return out
+
+
+def record_frames(cfg: DemoFramesConfig) -> dict:
+    """Render every task of `cfg` to `out/<TASK_NAME>_frames.hdf5`; returns (and writes) a summary."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
+        raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
+                         f"each task has 0..{INIT_STATES_PER_TASK - 1}")
+    if cfg.stride < 1:
+        raise ValueError(f"stride must be >= 1, got {cfg.stride}")
+    init_indices = list(range(cfg.first_init, cfg.first_init + cfg.episodes))
+    jobs = [(cfg, t, chunk) for t in cfg.tasks for chunk in split_evenly(init_indices, max(1, cfg.workers))]
+    if cfg.workers > 1:
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:  # spawn: one MuJoCo/EGL context per worker
+            outputs = pool.starmap(_render_init_states, jobs)
+    else:
+        outputs = [_render_init_states(*job) for job in jobs]
+    runs_by_task: dict[int, list[dict]] = {}
+    for (_, task_index, _), output in zip(jobs, outputs):
+        runs_by_task.setdefault(task_index, []).extend(output)
+    written = {}
+    for task_index, runs in runs_by_task.items():
+        runs.sort(key=lambda r: r["init_index"])
+        task = task_info(cfg.suite, task_index)
+        used = [r["init_index"] for r in runs if r["agentview_rgb"]]
+        if not used:
+            raise RuntimeError(f"{task.name}: the expert failed from every init state; no frames")
+        frames = {key: np.stack([f for r in runs for f in r[key]]) for key in ("agentview_rgb", "eye_in_hand_rgb")}
+        path = out / f"{task.name}{FRAMES_SUFFIX}"
+        write_frames_file(path, frames, image_convention=IMAGE_CONVENTION,
+                          attrs={"suite": cfg.suite, "task_index": task_index, "init_indices": used,
+                                 "failed_init_indices": sorted(set(r["init_index"] for r in runs) - set(used)),
+                                 "stride": cfg.stride, "source": "clean scripted expert (worlddit demo-frames)"})
+        written[task.name] = {"file": str(path), "frames": len(frames["agentview_rgb"]), "init_indices": used}
+        print(f"[demo-frames] {task.name}: {len(frames['agentview_rgb'])} frame pairs from {len(used)}/{len(runs)} "
+              f"init states -> {path}", flush=True)
+    result = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "tasks": written}
+    (out / "demo_frames_summary.json").write_text(json.dumps(result, indent=1))
+    return result
