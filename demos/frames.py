@@ -11,11 +11,11 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from demos.record import find_plan, split_evenly
+from demos.record import config_record, find_plan, finished_run, split_evenly
 from pipeline.libero_hdf5 import FRAMES_SUFFIX, write_frames_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
 from simulator.protocol import INIT_STATES_PER_TASK
@@ -54,6 +54,8 @@ def _render_init_states(cfg: DemoFramesConfig, task_index: int, init_indices: li
 def record_frames(cfg: DemoFramesConfig) -> dict:
     """Render every task of `cfg` to `out/<TASK_NAME>_frames.hdf5`; returns (and writes) a summary."""
     out = Path(cfg.out)
+    if (done := finished_run(out / "demo_frames_summary.json", cfg, "demo-frames")) is not None:
+        return done
     out.mkdir(parents=True, exist_ok=True)
     if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
         raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
@@ -86,6 +88,6 @@ def record_frames(cfg: DemoFramesConfig) -> dict:
         written[task.name] = {"file": str(path), "frames": len(frames["agentview_rgb"]), "init_indices": used}
         print(f"[demo-frames] {task.name}: {len(frames['agentview_rgb'])} frame pairs from {len(used)}/{len(runs)} "
               f"init states -> {path}", flush=True)
-    result = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "tasks": written}
+    result = {"config": config_record(cfg), "tasks": written}
     (out / "demo_frames_summary.json").write_text(json.dumps(result, indent=1))
     return result

@@ -211,6 +211,31 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
     return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
 
 
+def config_record(cfg) -> dict:
+    """A run's config as its summary stores it (JSON types)."""
+    return json.loads(json.dumps(asdict(cfg), default=str))
+
+
+def finished_run(summary_file: Path, cfg, tool: str) -> dict | None:
+    """The summary of a finished run in this output directory with the same settings (worker count and the
+    spelling of `out` aside), or None when there is none; a finished run with other settings is an error, so a
+    rerun of `make demo` after a crash reuses the recordings and two recordings never mix."""
+    if not summary_file.is_file():
+        return None
+    done = json.loads(summary_file.read_text())
+    ignored = {"workers", "out"}
+    same = {k: v for k, v in done["config"].items() if k not in ignored} == \
+        {k: v for k, v in config_record(cfg).items() if k not in ignored}
+    missing = [t["file"] for t in done["tasks"].values() if "file" in t and not Path(t["file"]).is_file()]
+    if not same or missing:
+        why = f"missing files {missing}" if same else f"other settings ({done['config']})"
+        raise ValueError(f"{summary_file.parent} holds a finished {tool} run with {why}; use another --out or "
+                         f"delete {summary_file.parent}")
+    print(f"[{tool}] {summary_file.parent} already holds this run ({summary_file.name}); nothing to do "
+          f"(delete the directory to run again)", flush=True)
+    return done
+
+
 def split_evenly(items: list[int], parts: int) -> list[list[int]]:
     return [chunk.tolist() for chunk in np.array_split(np.array(items, dtype=int), parts) if len(chunk)]
 
@@ -218,6 +243,8 @@ def split_evenly(items: list[int], parts: int) -> list[list[int]]:
 def record_demos(cfg: DemoDataConfig) -> dict:
     """Record every task of `cfg`; writes one HDF5 per task and `demo_data_summary.json`; returns the summary."""
     out = Path(cfg.out)
+    if (done := finished_run(out / "demo_data_summary.json", cfg, "demo-data")) is not None:
+        return done
     out.mkdir(parents=True, exist_ok=True)
     init_indices = list(range(cfg.first_init, cfg.first_init + cfg.episodes))
     if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
@@ -240,7 +267,7 @@ def record_demos(cfg: DemoDataConfig) -> dict:
     else:
         outputs = [_record_init_states(*job) for job in jobs]
     results = [r for output in outputs for r in output]
-    summary = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "tasks": {}}
+    summary = {"config": config_record(cfg), "tasks": {}}
     for task_index in cfg.tasks:
         task = task_info(cfg.suite, task_index)
         mine = sorted((r for r in results if r.task_index == task_index), key=lambda r: r.init_index)

@@ -110,6 +110,13 @@ def pretrain_encoder(cfg: MAEConfig) -> Path:
     import timm
     from safetensors.torch import save_file
 
+    out = Path(cfg.out)
+    settings = json.loads(json.dumps(asdict(cfg), default=str))
+    record = out.with_suffix(".json")
+    if out.is_file() and record.is_file() and json.loads(record.read_text()).get("settings") == settings:
+        # A rerun (make demo after a crash) keeps the weights: caches and checkpoints name them by checksum.
+        print(f"[pretrain-encoder] {out} was pretrained with these settings ({record.name}); nothing to do")
+        return out
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     images = load_frames(cfg.sources, cfg.frame_stride)
@@ -135,15 +142,13 @@ def pretrain_encoder(cfg: MAEConfig) -> Path:
         losses.append(loss.item())
         if step % 20 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
-    out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     save_file({k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}, str(tmp))
     os.replace(tmp, out)
-    summary = {**json.loads(json.dumps(asdict(cfg), default=str)),
-               "frames": len(images), "first_loss": float(np.mean(losses[:20])),
+    summary = {"settings": settings, "frames": len(images), "first_loss": float(np.mean(losses[:20])),
                "final_loss": float(np.mean(losses[-20:])), "seconds": round(time.perf_counter() - start, 1)}
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    record.write_text(json.dumps(summary, indent=1))
     print(f"[pretrain-encoder] {out}: loss {summary['first_loss']:.4f} -> {summary['final_loss']:.4f} "
           f"in {summary['seconds']} s; use: --image-encoder {cfg.encoder} --image-weights {out}")
     return out

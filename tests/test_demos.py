@@ -132,3 +132,20 @@ def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_fram
         one_step = diff(recorded_frames[3], recorded_frames[2])
         assert diff(fourth[view], recorded_frames[3]) < 0.4 * one_step, view
 
+
+
+def test_a_finished_recording_is_reused_and_one_with_other_settings_refused(recorded, tmp_path):
+    from demos.record import config_record, record_demos
+
+    path, _ = recorded
+    cfg = DemoDataConfig("libero_spatial", tmp_path, episodes=2, workers=2)
+    summary = {"config": config_record(cfg), "tasks": {"t": {"file": str(path)}}}
+    (tmp_path / "demo_data_summary.json").write_text(json.dumps(summary))
+    # same settings (another worker count): returned as is, no simulator built
+    assert record_demos(DemoDataConfig("libero_spatial", tmp_path, episodes=2, workers=1)) == summary
+    with pytest.raises(ValueError, match="other settings"):
+        record_demos(DemoDataConfig("libero_spatial", tmp_path, episodes=2, noise=0.2))
+    summary["tasks"]["t"]["file"] = str(tmp_path / "gone.hdf5")
+    (tmp_path / "demo_data_summary.json").write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match="missing files"):
+        record_demos(cfg)

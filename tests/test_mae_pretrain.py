@@ -44,6 +44,14 @@ def test_pretrain_encoder_writes_weights_the_cache_can_load(tmp_path):
     assert encoder.identity["source"] == "file"
     assert encoder.identity["checksum"] != load_image_encoder(TINY_VIT, random=True).identity["checksum"]
     assert (tmp_path / "mae.json").is_file()
+    # a rerun with the same settings keeps the weights (caches name them by checksum); other settings retrain
+    weights = out.read_bytes()
+    again = CliRunner().invoke(app, ["pretrain-encoder", str(raw), "--out", str(out), "--steps", "3",
+                                     "--batch-size", "4", "--device", "cpu"])
+    assert again.exit_code == 0 and "nothing to do" in again.output and out.read_bytes() == weights
+    other = CliRunner().invoke(app, ["pretrain-encoder", str(raw), "--out", str(out), "--steps", "3",
+                                     "--batch-size", "4", "--device", "cpu", "--seed", "1"])
+    assert other.exit_code == 0 and "nothing to do" not in other.output and out.read_bytes() != weights
 
 
 def test_frames_files_are_read_like_the_demos_they_hold_and_sources_add_up(tmp_path):
