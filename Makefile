@@ -46,20 +46,29 @@ params:
 # Several GPUs: torchrun --nproc-per-node 8 -m cli train ... (paper fine-tune: 32 x 2 x 8 GPUs = 512).
 
 # ---- the embedded end-to-end demo (CPU, no downloads) -------------------------------------------------------
-# Scripted demonstrations of one libero_spatial task recorded in the simulator (init states 0 .. N-1) with noise
-# injection (noisy actions executed, clean expert labels); a small image encoder pretrained as an MAE on frames
-# of the clean expert at the same init states (rendered every DEMO_FRAME_STRIDE-th step, no demonstrations);
-# stage one, stage two, and stage three on init states never demonstrated.
+# Scripted demonstrations of one libero_spatial task recorded in the simulator (init states 0 .. N-1), once clean
+# and once with noise injection (noisy actions executed, clean expert labels), a small image encoder pretrained
+# as an MAE on the clean frames, stage one, stage two and stage three on init states never demonstrated.
+# DEMO_CLEAN=0: no clean recording; the MAE learns from frames of the clean expert rendered every
+# DEMO_FRAME_STRIDE-th state (`worlddit demo-frames`, 5 instead of 25 min); README, "Demo results".
 # Real runs use the pretrained MAE ViT-B/16 and CLIP encoders instead of these tiny ones.
 DEMO            ?= demo_out
 DEMO_SUITE      ?= libero_spatial
 DEMO_TASK       ?= 0
 DEMO_EPISODES   ?= 40
+DEMO_CLEAN      ?= 1
 DEMO_NOISE      ?= 0.2
 DEMO_NOISE_SEEDS ?= 0
 DEMO_FRAME_STRIDE ?= 4
 DEMO_MAE_STEPS  ?= 1200
 DEMO_MAE_SEED   ?= 0
+ifeq ($(DEMO_CLEAN),1)
+DEMO_SETS       = clean $(foreach s,$(DEMO_NOISE_SEEDS),noise$(s))
+DEMO_MAE_FRAMES = $(DEMO)/raw_clean
+else
+DEMO_SETS       = $(foreach s,$(DEMO_NOISE_SEEDS),noise$(s))
+DEMO_MAE_FRAMES = $(DEMO)/frames
+endif
 # Training length and batch: empty keeps the `demo` training preset's (training/config.py), the one place they are set.
 DEMO_STEPS      ?=
 DEMO_BATCH      ?=
@@ -76,21 +85,23 @@ DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_S
 demo:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
-	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations with noise $(DEMO_NOISE) (seeds $(DEMO_NOISE_SEEDS); init states 0..$$(($(DEMO_EPISODES)-1))), and clean expert frames for the encoder"
+	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations: $(DEMO_SETS) (noise $(DEMO_NOISE); init states 0..$$(($(DEMO_EPISODES)-1)))"
+	$(if $(filter 1,$(DEMO_CLEAN)),$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+	    --episodes $(DEMO_EPISODES) --workers 2 --out $(DEMO)/raw_clean)
 	for seed in $(DEMO_NOISE_SEEDS); do $(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
 	    --episodes $(DEMO_EPISODES) --workers 2 --noise $(DEMO_NOISE) --seed $$seed --out $(DEMO)/raw_noise$$seed \
 	    || exit 1; done
-	$(WORLDDIT) demo-frames --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --episodes $(DEMO_EPISODES) --workers 2 \
-	    --stride $(DEMO_FRAME_STRIDE) --out $(DEMO)/frames
-	@echo "== 2/6 TINY encoders (not the paper's): a 64-wide ViT pretrained as an MAE on the expert's frames, a random CLIP text tower"
+	$(if $(filter 1,$(DEMO_CLEAN)),,$(WORLDDIT) demo-frames --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+	    --episodes $(DEMO_EPISODES) --workers 2 --stride $(DEMO_FRAME_STRIDE) --out $(DEMO)/frames)
+	@echo "== 2/6 TINY encoders (not the paper's): a 64-wide ViT pretrained as an MAE on clean frames, a random CLIP text tower"
 	$(WORLDDIT) tiny-encoders $(DEMO)/encoders
-	$(WORLDDIT) pretrain-encoder $(DEMO)/frames --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS) \
+	$(WORLDDIT) pretrain-encoder $(DEMO_MAE_FRAMES) --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS) \
 	    --seed $(DEMO_MAE_SEED)
 	@echo "== 3/6 stage one: cache"
-	for seed in $(DEMO_NOISE_SEEDS); do $(WORLDDIT) cache $(DEMO)/raw_noise$$seed --suite $(DEMO_SUITE) \
-	    --out $(DEMO)/cache_noise$$seed $(DEMO_ENC) --val-fraction 0.05 --overwrite || exit 1; done
+	for set in $(DEMO_SETS); do $(WORLDDIT) cache $(DEMO)/raw_$$set --suite $(DEMO_SUITE) \
+	    --out $(DEMO)/cache_$$set $(DEMO_ENC) --val-fraction 0.05 --overwrite || exit 1; done
 	@echo "== 4/6 stage two: train"
-	$(WORLDDIT) train $(foreach s,$(DEMO_NOISE_SEEDS),--cache $(DEMO)/cache_noise$(s)) \
+	$(WORLDDIT) train $(foreach s,$(DEMO_SETS),--cache $(DEMO)/cache_$(s)) \
 	    --out $(DEMO)/run --preset demo \
 	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"

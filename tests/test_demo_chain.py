@@ -33,7 +33,8 @@ def invoke(*args):
 
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory, tiny_encoders):
-    """make demo's chain, each stage shortened: demonstrations, expert frames, MAE, cache, train, eval."""
+    """make demo's chain, each stage shortened: demonstrations, expert frames and the MAE on them (as
+    DEMO_CLEAN=0; the default's MAE on a raw recording is test_mae_pretrain's), cache, train, eval."""
     root = tmp_path_factory.mktemp("chain")
     invoke("demo-data", "--suite", SUITE, "--tasks", "0", "--episodes", 2, "--out", root / "raw")
     invoke("demo-frames", "--suite", SUITE, "--tasks", "0", "--episodes", 1, "--first-init", 5, "--stride", 50,
