@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 from demos.record import config_record, find_plan, finished_run, split_evenly
-from pipeline.libero_hdf5 import FRAMES_SUFFIX, write_frames_file
+from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, write_frames_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
 from simulator.protocol import INIT_STATES_PER_TASK
 
@@ -79,7 +79,7 @@ def record_frames(cfg: DemoFramesConfig) -> dict:
         used = [r["init_index"] for r in runs if r["agentview_rgb"]]
         if not used:
             raise RuntimeError(f"{task.name}: the expert failed from every init state; no frames")
-        frames = {key: np.stack([f for r in runs for f in r[key]]) for key in ("agentview_rgb", "eye_in_hand_rgb")}
+        frames = {key: np.stack([f for r in runs for f in r[key]]) for key in FRAME_KEYS}
         path = out / f"{task.name}{FRAMES_SUFFIX}"
         write_frames_file(path, frames, image_convention=IMAGE_CONVENTION,
                           attrs={"suite": cfg.suite, "task_index": task_index, "init_indices": used,
