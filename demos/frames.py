@@ -9,16 +9,15 @@ non-rendering environment (about 15 ms per step), its grasp offset found as the 
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from demos.record import config_record, find_plan, finished_run, split_evenly
+
+from demos.record import config_record, find_plan, finished_run, requested_init_states, run_per_task
 from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, write_frames_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
-from simulator.protocol import INIT_STATES_PER_TASK
 
 
 @dataclass
@@ -43,8 +42,8 @@ def _render_init_states(cfg: DemoFramesConfig, task_index: int, init_indices: li
                                            state_stride=cfg.stride)
             t1 = time.perf_counter()
             frames = [frames_from_obs(renderer.observe(state)) for state in (run.sim_states if run else [])]
-            out.append({"init_index": init_index,
-                        "agentview_rgb": [f["primary"] for f in frames], "eye_in_hand_rgb": [f["wrist"] for f in frames]})
+            out.append({"init_index": init_index, "agentview_rgb": [f["primary"] for f in frames],
+                        "eye_in_hand_rgb": [f["wrist"] for f in frames]})
             print(f"[demo-frames] task {task_index} init {init_index}: "
                   f"{len(frames) if run else 'expert FAILED, no'} frame pairs (offset {offset}, {tries} tries, "
                   f"{t1 - t0:.1f}s probe + {time.perf_counter() - t1:.1f}s render)", flush=True)
@@ -56,21 +55,12 @@ def record_frames(cfg: DemoFramesConfig) -> dict:
     out = Path(cfg.out)
     if (done := finished_run(out / "demo_frames_summary.json", cfg, "demo-frames")) is not None:
         return done
-    out.mkdir(parents=True, exist_ok=True)
-    if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
-        raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
-                         f"each task has 0..{INIT_STATES_PER_TASK - 1}")
+    init_indices = requested_init_states(cfg.first_init, cfg.episodes)
     if cfg.stride < 1:
         raise ValueError(f"stride must be >= 1, got {cfg.stride}")
-    init_indices = list(range(cfg.first_init, cfg.first_init + cfg.episodes))
-    jobs = [(cfg, t, chunk) for t in cfg.tasks for chunk in split_evenly(init_indices, max(1, cfg.workers))]
-    if cfg.workers > 1:
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:  # spawn: one MuJoCo/EGL context per worker
-            outputs = pool.starmap(_render_init_states, jobs)
-    else:
-        outputs = [_render_init_states(*job) for job in jobs]
+    out.mkdir(parents=True, exist_ok=True)
     runs_by_task: dict[int, list[dict]] = {}
-    for (_, task_index, _), output in zip(jobs, outputs):
+    for task_index, output in run_per_task(_render_init_states, cfg, init_indices):
         runs_by_task.setdefault(task_index, []).extend(output)
     written = {}
     for task_index, runs in runs_by_task.items():

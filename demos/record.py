@@ -236,8 +236,27 @@ def finished_run(summary_file: Path, cfg, tool: str) -> dict | None:
     return done
 
 
-def split_evenly(items: list[int], parts: int) -> list[list[int]]:
-    return [chunk.tolist() for chunk in np.array_split(np.array(items, dtype=int), parts) if len(chunk)]
+def requested_init_states(first_init: int, episodes: int) -> list[int]:
+    """Init states first_init .. first_init + episodes - 1 of every task, checked against the task's count."""
+    if first_init < 0 or first_init + episodes > INIT_STATES_PER_TASK:
+        raise ValueError(f"init states {first_init}..{first_init + episodes - 1} requested; "
+                         f"each task has 0..{INIT_STATES_PER_TASK - 1}")
+    return list(range(first_init, first_init + episodes))
+
+
+def run_per_task(worker, cfg, init_indices: list[int]) -> list[tuple[int, list]]:
+    """`worker(cfg, task_index, init_indices_part)` for every task of `cfg`, its init states split evenly among
+    `cfg.workers` processes; (task_index, the worker's output) per part, in order."""
+    parts = [chunk.tolist() for chunk in np.array_split(np.array(init_indices, dtype=int), max(1, cfg.workers))
+             if len(chunk)]
+    jobs = [(cfg, t, part) for t in cfg.tasks for part in parts]
+    if cfg.workers > 1:
+        # spawn, not fork: each worker opens its own MuJoCo/EGL context.
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            outputs = pool.starmap(worker, jobs)
+    else:
+        outputs = [worker(*job) for job in jobs]
+    return [(task_index, output) for (_, task_index, _), output in zip(jobs, outputs)]
 
 
 def record_demos(cfg: DemoDataConfig) -> dict:
@@ -245,11 +264,8 @@ def record_demos(cfg: DemoDataConfig) -> dict:
     out = Path(cfg.out)
     if (done := finished_run(out / "demo_data_summary.json", cfg, "demo-data")) is not None:
         return done
+    init_indices = requested_init_states(cfg.first_init, cfg.episodes)
     out.mkdir(parents=True, exist_ok=True)
-    init_indices = list(range(cfg.first_init, cfg.first_init + cfg.episodes))
-    if cfg.first_init < 0 or cfg.first_init + cfg.episodes > INIT_STATES_PER_TASK:
-        raise ValueError(f"init states {cfg.first_init}..{cfg.first_init + cfg.episodes - 1} requested; "
-                         f"each task has 0..{INIT_STATES_PER_TASK - 1}")
     settings = {"suite": cfg.suite, "noise": cfg.noise, "seed": cfg.seed,
                 "steps_after_success": cfg.steps_after_success}
     settings_file = out / EPISODES_DIR / "settings.json"
@@ -258,15 +274,7 @@ def record_demos(cfg: DemoDataConfig) -> dict:
                          f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
     settings_file.parent.mkdir(parents=True, exist_ok=True)
     settings_file.write_text(json.dumps(settings))
-    jobs = [(cfg, t, chunk) for t in cfg.tasks
-            for chunk in split_evenly(init_indices, max(1, cfg.workers))]
-    if cfg.workers > 1:
-        # spawn, not fork: each worker opens its own MuJoCo/EGL context.
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            outputs = pool.starmap(_record_init_states, jobs)
-    else:
-        outputs = [_record_init_states(*job) for job in jobs]
-    results = [r for output in outputs for r in output]
+    results = [r for _, output in run_per_task(_record_init_states, cfg, init_indices) for r in output]
     summary = {"config": config_record(cfg), "tasks": {}}
     for task_index in cfg.tasks:
         task = task_info(cfg.suite, task_index)
