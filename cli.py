@@ -131,6 +131,9 @@ def train(
     horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default 7)."),
     state_noise: Optional[float] = typer.Option(
         None, help="Std of training-time noise on the standardized state inputs (0: off)."),
+    rgb_patches: Optional[int] = typer.Option(
+        None, help="RGB patches per camera the world objective predicts: an evenly spaced sub-grid of the "
+                   "cached 8x8 (16 = 4x4; default: all 64)."),
 ) -> None:
     """Stage two: train the policy from caches alone (torchrun for several GPUs or nodes)."""
     from training import TrainConfig, train as run_training
@@ -140,7 +143,7 @@ def train(
         batch_size=batch_size, grad_accum=grad_accum, lr=lr, bf16=bf16, ema_decay=ema_decay,
         compile=compile or None, shuffle=shuffle, workers=workers, val_every=val_every, save_every=save_every,
         keep=keep, log_every=log_every, device=device, seed=seed, context_steps=context_steps, horizon=horizon,
-        state_noise=state_noise))
+        state_noise=state_noise, rgb_patches=rgb_patches))
 
 
 @app.command("probe-inputs")

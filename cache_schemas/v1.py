@@ -6,7 +6,10 @@ D image token width, R kept RGB-target patches (64), Q patch size (768), E text 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+import numpy as np
 
 SCHEMA_NAME = "worlddit-cache"
 SCHEMA_VERSION = 1
@@ -54,6 +57,26 @@ SPLITS = ("train", "val")
 # Keys every version-1 manifest has; stage two relies on them.
 MANIFEST_KEYS = ("schema", "schema_version", "suite", "encoders", "preprocessing", "windows", "sources",
                  "counts", "stats", "build")
+
+
+def evenly_spaced(first: int, last: int, n: int) -> tuple[int, ...]:
+    """n patch rows (= cols) spread evenly over first..last, both ends kept: DESIGN.md, "RGB target"."""
+    return tuple(int(r) for r in np.round(np.linspace(first, last, n)))
+
+
+def target_subgrid(rgb_target: dict, per_camera: int) -> list[int]:
+    """Positions, among a cache's RGB-target patches of one camera (its manifest's preprocessing.rgb_target),
+    of the evenly spaced sub-grid of `per_camera` patches that a network with fewer RGB tokens predicts (the
+    CPU demo's network: 16 of the 64). All of them when per_camera is the cache's count."""
+    rows, side = list(rgb_target["rows"]), math.isqrt(per_camera)
+    if side * side != per_camera or not 1 < side <= len(rows):
+        raise ValueError(f"{per_camera} RGB patches per camera: need a square number between 4 and "
+                         f"{len(rows) ** 2} (the cache keeps a {len(rows)}x{len(rows)} grid)")
+    sub = evenly_spaced(rows[0], rows[-1], side)
+    if not set(sub) <= set(rows):
+        raise ValueError(f"a {side}x{side} RGB grid (rows {sub}) is not part of the cache's (rows {rows})")
+    at = [rows.index(r) for r in sub]
+    return [i * len(rows) + j for i in at for j in at]
 
 
 def shard_name(shard: int) -> str:

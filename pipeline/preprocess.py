@@ -7,6 +7,8 @@ import cv2
 import numpy as np
 import torch
 
+from cache_schemas import v1
+
 IMAGE_SIZE = 224
 PATCH_SIZE = 16
 GRID = IMAGE_SIZE // PATCH_SIZE  # 14 patches per side
@@ -14,7 +16,7 @@ CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 TARGET_GRID = 8
 # Evenly spaced 8x8 sub-grid of the 14x14 patches: rows/cols 0, 2, 4, 6, 7, 9, 11, 13.
-TARGET_ROWS = tuple(int(r) for r in np.round(np.linspace(0, GRID - 1, TARGET_GRID)))
+TARGET_ROWS = v1.evenly_spaced(0, GRID - 1, TARGET_GRID)
 TARGET_PATCH_INDICES = tuple(r * GRID + c for r in TARGET_ROWS for c in TARGET_ROWS)
 TARGET_PATCH_DIM = PATCH_SIZE * PATCH_SIZE * 3  # 768
 TARGET_NORM_EPS = 1e-6

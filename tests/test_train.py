@@ -19,10 +19,10 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 import cli
-from cache_schemas import CacheError, open_cache
+from cache_schemas import CacheError, open_cache, v1
 from pipeline.build import CacheConfig, build_cache
 from pipeline.synthetic import make_raw_suite
-from training import TrainConfig, train
+from training import TrainConfig, Trainer, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
 from training.data import Geometry, HostMemory, WindowBatches, WindowIndex, pooled_stats, read_episode
 from training.loader import bytes_per_window, micro_batches, ordered_map
@@ -98,6 +98,29 @@ def test_sample_follows_the_batch_contract(cache_dir):
     # the episode buffer cuts the very same window
     b = {k: v[0] for k, v in batches.cut([w], {ep: read_episode(index, ep)}).items()}
     assert all(torch.equal(s[k], b[k]) for k in s)
+
+
+def test_fewer_rgb_tokens_train_on_an_evenly_spaced_subgrid(cache_dir, tmp_path):
+    """--rgb-patches 16 predicts 16 of the 64 cached patches per camera: rows and cols 0, 4, 9, 13 of 14."""
+    target = open_cache(cache_dir).manifest["preprocessing"]["rgb_target"]
+    keep = v1.target_subgrid(target, 16)
+    assert [target["patch_indices"][k] for k in keep] == [r * 14 + c for r in (0, 4, 9, 13) for c in (0, 4, 9, 13)]
+    assert v1.target_subgrid(target, 64) == list(range(64))
+    for bad in (15, 36, 1, 100):  # not square, not on the cached grid, too few, too many
+        with pytest.raises(ValueError, match="RGB"):
+            v1.target_subgrid(target, bad)
+    assert Trainer(tiny(cache_dir, tmp_path / "all")).rgb_keep is None
+    trainer = Trainer(tiny(cache_dir, tmp_path / "sub", rgb_patches=16))
+    assert trainer.policy.config.rgb_patches_per_camera == 16
+    batches = micro_batches(trainer.order, 0, 0)
+    batch = next(micro_batches(trainer.order, 0, 0))
+    cut = trainer._to_device(batch)["rgb_target"]
+    torch.testing.assert_close(cut, batch["rgb_target"][:, keep + [64 + k for k in keep]], rtol=0, atol=0)
+    assert torch.isfinite(trainer.train_step(batches)).all()
+    checkpoint = trainer._save()
+    assert Trainer(tiny(cache_dir, tmp_path / "fine", init=checkpoint)).policy.config.rgb_patches_per_camera == 16
+    with pytest.raises(CheckpointError, match="16 RGB patches per camera"):
+        Trainer(tiny(cache_dir, tmp_path / "other", init=checkpoint, rgb_patches=64))
 
 
 def test_data_order_is_pure_disjoint_and_skips_ahead(cache_dir):

@@ -43,6 +43,7 @@ class TrainConfig:
     state_noise: float = 0.0              # std of noise on the standardized state inputs (model.config)
     context_steps: int = 3
     horizon: int = 7
+    rgb_patches: Optional[int] = None     # RGB patches per camera predicted, a sub-grid of the cached 64 (None: all)
     # data
     shuffle: str = "window"               # window: global permutation; episode: episode-local buffer
     shuffle_episodes: int = 16            # episodes per buffer in episode mode
@@ -86,7 +87,7 @@ class TrainConfig:
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.
 RESUME_FIELDS = ("model", "batch_size", "grad_accum", "lr", "weight_decay", "betas", "warmup_epochs",
                  "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb",
-                 "state_noise", "context_steps", "horizon", "shuffle", "shuffle_episodes", "seed", "epochs",
+                 "state_noise", "context_steps", "horizon", "rgb_patches", "shuffle", "shuffle_episodes", "seed", "epochs",
                  "max_steps")
 
 PRESETS = {

@@ -20,7 +20,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from cache_schemas import SCHEMA_VERSION
+from cache_schemas import SCHEMA_VERSION, v1
 from model.config import PRESETS, WorldDiTConfig
 from model.policy import WorldDiTPolicy
 from training.checkpoint import (CheckpointError, latest_checkpoint, load_checked, load_train_state,
@@ -100,6 +100,7 @@ class Trainer:
         self.ema = build_ema(self.policy, cfg.ema_decay) if cfg.ema_decay else None
         self.optimizer = build_optimizer(self.policy, cfg, self.device)
         self.scheduler = build_scheduler(self.optimizer, cfg, warmup, self.total_steps)
+        self.rgb_keep = self._rgb_keep()
         self.step = 0
         if resume_from is not None:
             self._restore(resume_from)
@@ -120,17 +121,31 @@ class Trainer:
         if source is None:
             if cfg.model not in PRESETS:
                 raise ValueError(f"unknown network preset {cfg.model!r}; choose from {sorted(PRESETS)}")
+            rgb = {"rgb_patches_per_camera": cfg.rgb_patches} if cfg.rgb_patches is not None else {}
             net = PRESETS[cfg.model](token_dim=self.caches[0].token_dim, text_dim=self.caches[0].text_dim,
-                                     num_patches=self.encoders["image"]["num_tokens"] - 1, **loss)
+                                     num_patches=self.encoders["image"]["num_tokens"] - 1, **loss, **rgb)
             return WorldDiTPolicy(net, stats)
         loaded, meta = load_checked(source, self.encoders)
         net: WorldDiTConfig = loaded.config
         if (net.context_steps, net.horizon) != (cfg.context_steps, cfg.horizon):
             raise CheckpointError(f"{source} has C={net.context_steps}, H={net.horizon}; this run asks for "
                                   f"C={cfg.context_steps}, H={cfg.horizon}")
+        if cfg.rgb_patches not in (None, net.rgb_patches_per_camera):
+            raise CheckpointError(f"{source} predicts {net.rgb_patches_per_camera} RGB patches per camera; this "
+                                  f"run asks for {cfg.rgb_patches}")
         policy = WorldDiTPolicy(replace(net, **loss), stats)
         policy.net.load_state_dict(loaded.net.state_dict())
         return policy
+
+    def _rgb_keep(self) -> Optional[torch.Tensor]:
+        """Positions in a batch's rgb_target (both cameras' cached patches) of those the network predicts;
+        None for all of them."""
+        net, target = self.policy.config, self.caches[0].manifest["preprocessing"]["rgb_target"]
+        cached = len(target["patch_indices"])
+        if not net.use_rgb or net.rgb_patches_per_camera == cached:
+            return None
+        keep = v1.target_subgrid(target, net.rgb_patches_per_camera)
+        return torch.tensor(keep + [cached + k for k in keep], device=self.device)
 
     def _restore(self, checkpoint: Path) -> None:
         state = load_train_state(checkpoint)
@@ -172,7 +187,11 @@ class Trainer:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     def _to_device(self, batch: dict) -> dict:
-        return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        """The batch on the device, its RGB targets cut to the network's patches."""
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        if self.rgb_keep is not None:
+            batch["rgb_target"] = batch["rgb_target"][:, self.rgb_keep]
+        return batch
 
     def _generator(self, *key: int) -> torch.Generator:
         return torch.Generator(self.device).manual_seed(noise_seed(*key))
