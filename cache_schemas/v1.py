@@ -66,8 +66,8 @@ def evenly_spaced(first: int, last: int, n: int) -> tuple[int, ...]:
 
 def target_subgrid(rgb_target: dict, per_camera: int) -> list[int]:
     """Positions, among a cache's RGB-target patches of one camera (its manifest's preprocessing.rgb_target),
-    of the evenly spaced sub-grid of `per_camera` patches that a network with fewer RGB tokens predicts (the
-    CPU demo's network: 16 of the 64). All of them when per_camera is the cache's count."""
+    of the evenly spaced sub-grid of `per_camera` patches that a network with fewer RGB tokens predicts
+    (`worlddit train --rgb-patches 16`: 16 of the 64). All of them when per_camera is the cache's count."""
     rows, side = list(rgb_target["rows"]), math.isqrt(per_camera)
     if side * side != per_camera or not 1 < side <= len(rows):
         raise ValueError(f"{per_camera} RGB patches per camera: need a square number between 4 and "
