@@ -113,7 +113,7 @@ def test_fewer_rgb_tokens_train_on_an_evenly_spaced_subgrid(cache_dir, tmp_path)
     trainer = Trainer(tiny(cache_dir, tmp_path / "sub", rgb_patches=16))
     assert trainer.policy.config.rgb_patches_per_camera == 16
     batches = micro_batches(trainer.order, 0, 0)
-    batch = next(micro_batches(trainer.order, 0, 0))
+    batch = next(batches)
     cut = trainer._to_device(batch)["rgb_target"]
     torch.testing.assert_close(cut, batch["rgb_target"][:, keep + [64 + k for k in keep]], rtol=0, atol=0)
     assert torch.isfinite(trainer.train_step(batches)).all()

@@ -87,8 +87,8 @@ class TrainConfig:
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.
 RESUME_FIELDS = ("model", "batch_size", "grad_accum", "lr", "weight_decay", "betas", "warmup_epochs",
                  "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb",
-                 "state_noise", "context_steps", "horizon", "rgb_patches", "shuffle", "shuffle_episodes", "seed", "epochs",
-                 "max_steps")
+                 "state_noise", "context_steps", "horizon", "rgb_patches", "shuffle", "shuffle_episodes", "seed",
+                 "epochs", "max_steps")
 
 PRESETS = {
     "tiny": TrainConfig(model="tiny", epochs=4, batch_size=4, lr=1e-3, warmup_steps=2, workers=0, log_every=1,
