@@ -149,23 +149,45 @@ class EpisodeResult:
     steps: int
 
 
-def _episode_file(out: Path, task_index: int, init_index: int) -> Path:
+def episode_file(out: Path, task_index: int, init_index: int) -> Path:
+    """Where a run in progress keeps one finished init state; rerunning the command resumes from these."""
     return Path(out) / EPISODES_DIR / f"task{task_index:03d}_init{init_index:02d}.npz"
 
 
-def _save_episode(path: Path, result: EpisodeResult, demo: RawDemo | None) -> None:
-    """One finished episode (its demo if recorded), written atomically: a crash loses at most the one running."""
+def save_episode_file(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+    """One finished init state (JSON `meta` and its arrays), written atomically: a crash loses at most the one
+    running."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {} if demo is None else {f.name: np.asarray(getattr(demo, f.name)) for f in fields(RawDemo)}
     tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez(tmp, result=np.array(json.dumps(asdict(result))), **arrays)
+    np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
     tmp.replace(path)
 
 
-def _load_episode(path: Path) -> tuple[EpisodeResult, RawDemo | None]:
+def load_episode_file(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     with np.load(path, allow_pickle=False) as data:
-        result = EpisodeResult(**json.loads(str(data["result"])))
-        demo = RawDemo(**{f.name: data[f.name] for f in fields(RawDemo)}) if result.success else None
+        return json.loads(str(data["meta"])), {k: data[k] for k in data.files if k != "meta"}
+
+
+def claim_episode_dir(out: Path, settings: dict) -> None:
+    """Mark `out`'s episode directory as holding a run with `settings`; one left by an interrupted run with
+    other settings is an error, so a resumed run never mixes two settings."""
+    settings_file = Path(out) / EPISODES_DIR / "settings.json"
+    if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
+        raise ValueError(f"{out} holds episodes of an interrupted run with other settings "
+                         f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
+    settings_file.parent.mkdir(parents=True, exist_ok=True)
+    settings_file.write_text(json.dumps(settings))
+
+
+def _save_episode(path: Path, result: EpisodeResult, demo: RawDemo | None) -> None:
+    arrays = {} if demo is None else {f.name: np.asarray(getattr(demo, f.name)) for f in fields(RawDemo)}
+    save_episode_file(path, asdict(result), arrays)
+
+
+def _load_episode(path: Path) -> tuple[EpisodeResult, RawDemo | None]:
+    meta, arrays = load_episode_file(path)
+    result = EpisodeResult(**meta)
+    demo = RawDemo(**{f.name: arrays[f.name] for f in fields(RawDemo)}) if result.success else None
     if demo is not None:
         demo.model_file = str(demo.model_file)
     return result, demo
@@ -185,9 +207,9 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
     """Worker: probe and record a run of init states of one task, each saved as it finishes; init states
     already saved by an earlier (interrupted) run are skipped."""
     out = Path(cfg.out)
-    todo = [i for i in init_indices if not _episode_file(out, task_index, i).is_file()]
+    todo = [i for i in init_indices if not episode_file(out, task_index, i).is_file()]
     if not todo:
-        return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
+        return [_load_episode(episode_file(out, task_index, i))[0] for i in init_indices]
     with LiberoEnv(cfg.suite, task_index, render=False) as probe_env, LiberoEnv(cfg.suite, task_index) as record_env:
         for init_index in todo:
             noise = dict(noise=cfg.noise, seed=noise_seed(cfg.seed, task_index, init_index))
@@ -203,12 +225,12 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
             success = recorded is not None and recorded.success
             result = EpisodeResult(task_index, init_index, success, chosen, tries, t1 - t0, t2 - t1,
                                    recorded.steps if recorded else 0)
-            _save_episode(_episode_file(out, task_index, init_index), result, recorded.demo if success else None)
+            _save_episode(episode_file(out, task_index, init_index), result, recorded.demo if success else None)
             print(f"[demo-data] task {task_index} init {init_index}: "
                   f"{'recorded' if success else 'FAILED'} (offset {chosen}, {tries} probe tries, "
                   f"{recorded.steps if recorded else 0} steps, {t1 - t0:.1f}s probe + {t2 - t1:.1f}s record)",
                   flush=True)
-    return [_load_episode(_episode_file(out, task_index, i))[0] for i in init_indices]
+    return [_load_episode(episode_file(out, task_index, i))[0] for i in init_indices]
 
 
 def config_record(cfg) -> dict:
@@ -266,14 +288,8 @@ def record_demos(cfg: DemoDataConfig) -> dict:
         return done
     init_indices = requested_init_states(cfg.first_init, cfg.episodes)
     out.mkdir(parents=True, exist_ok=True)
-    settings = {"suite": cfg.suite, "noise": cfg.noise, "seed": cfg.seed,
-                "steps_after_success": cfg.steps_after_success}
-    settings_file = out / EPISODES_DIR / "settings.json"
-    if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
-        raise ValueError(f"{out} holds episodes of an interrupted run with other settings "
-                         f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
-    settings_file.parent.mkdir(parents=True, exist_ok=True)
-    settings_file.write_text(json.dumps(settings))
+    claim_episode_dir(out, {"suite": cfg.suite, "noise": cfg.noise, "seed": cfg.seed,
+                            "steps_after_success": cfg.steps_after_success})
     results = [r for _, output in run_per_task(_record_init_states, cfg, init_indices) for r in output]
     summary = {"config": config_record(cfg), "tasks": {}}
     for task_index in cfg.tasks:
@@ -284,7 +300,7 @@ def record_demos(cfg: DemoDataConfig) -> dict:
                  "failed_init_indices": [r.init_index for r in mine if not r.success],
                  "episodes": [asdict(r) for r in mine]}
         if recorded:  # demos in init-state order: demo_i is the i-th recorded init state
-            demos = [_load_episode(_episode_file(out, task_index, i))[1] for i in recorded]
+            demos = [_load_episode(episode_file(out, task_index, i))[1] for i in recorded]
             entry["file"] = str(write_task_file(out, task, demos))
         summary["tasks"][task.name] = entry
         print(f"[demo-data] {task.name}: {len(recorded)}/{len(mine)} episodes recorded", flush=True)

@@ -101,12 +101,12 @@ def test_first_recorded_frame_is_the_evaluators_first_frame_and_labels_are_clean
 
 
 def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, tmp_path):
-    from demos.record import EpisodeResult, _episode_file, _load_episode, _record_init_states, _save_episode
+    from demos.record import EpisodeResult, episode_file, _load_episode, _record_init_states, _save_episode
 
     _, demo = recorded
     result = EpisodeResult(0, 7, True, 0.045, 1, 3.0, 30.0, len(demo.actions))
-    _save_episode(_episode_file(tmp_path, 0, 7), result, demo)
-    loaded_result, loaded = _load_episode(_episode_file(tmp_path, 0, 7))
+    _save_episode(episode_file(tmp_path, 0, 7), result, demo)
+    loaded_result, loaded = _load_episode(episode_file(tmp_path, 0, 7))
     assert loaded_result == result and loaded.model_file == demo.model_file
     np.testing.assert_array_equal(loaded.agentview_rgb, demo.agentview_rgb)
     # A rerun finds init state 7 done: no simulator is built, the saved result comes back.
@@ -149,3 +149,28 @@ def test_a_finished_recording_is_reused_and_one_with_other_settings_refused(reco
     (tmp_path / "demo_data_summary.json").write_text(json.dumps(summary))
     with pytest.raises(ValueError, match="missing files"):
         record_demos(cfg)
+
+
+def test_rendered_frames_survive_a_crash_and_are_not_rendered_again(tmp_path):
+    from demos.frames import DemoFramesConfig, record_frames
+    from demos.record import EPISODES_DIR, claim_episode_dir, episode_file, save_episode_file
+    from pipeline.libero_hdf5 import read_frames_file
+
+    # An interrupted run left init state 5 rendered (two frame pairs) and init state 6 failed (none).
+    settings = {"suite": "libero_spatial", "stride": 4, "steps_after_success": 10}
+    claim_episode_dir(tmp_path, settings)
+    pairs = {"agentview_rgb": np.full((2, 128, 128, 3), 7, np.uint8),
+             "eye_in_hand_rgb": np.full((2, 128, 128, 3), 9, np.uint8)}
+    save_episode_file(episode_file(tmp_path, 0, 5), {"init_index": 5}, pairs)
+    save_episode_file(episode_file(tmp_path, 0, 6), {"init_index": 6},
+                      {k: np.zeros((0, 128, 128, 3), np.uint8) for k in pairs})
+    with pytest.raises(ValueError, match="other settings"):
+        record_frames(DemoFramesConfig("libero_spatial", tmp_path, episodes=2, first_init=5, stride=2))
+    # The rerun renders nothing (no simulator is built) and writes the saved frames.
+    summary = record_frames(DemoFramesConfig("libero_spatial", tmp_path, episodes=2, first_init=5))
+    (task,) = summary["tasks"].values()
+    assert task["init_indices"] == [5] and task["frames"] == 2
+    frames, _ = read_frames_file(task["file"])
+    for key, value in pairs.items():
+        np.testing.assert_array_equal(frames[key], value)
+    assert not (tmp_path / EPISODES_DIR).exists()
