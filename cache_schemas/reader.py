@@ -61,6 +61,12 @@ class Cache:
     num_episodes = property(lambda self: len(self.episodes["episode_index"]))
 
     @cached_property
+    def task_instructions(self) -> dict[str, str]:
+        """LIBERO task name (from each episode's source file) -> the instruction its text embedding encodes."""
+        e = self.episodes
+        return {v1.task_name(str(f)): self.instructions[int(t)] for f, t in zip(e["source_file"], e["task_index"])}
+
+    @cached_property
     def text_embeds(self) -> np.ndarray:
         import zarr
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -52,6 +53,11 @@ EPISODE_COLUMNS = {"episode_index": "int64", "shard": "int64", "offset": "int64"
                    "task_index": "int64", "source_file": "string", "demo_key": "string", "split": "string"}
 WINDOW_COLUMNS = {"window_index": "int64", "episode_index": "int64", "start": "int64", "split": "string"}
 TASK_COLUMNS = {"task_index": "int64", "instruction": "string"}
+
+
+def task_name(source_file: str) -> str:
+    """The LIBERO task name of a raw task file `<TASK_NAME>_demo.hdf5` (an episodes row's `source_file`)."""
+    return Path(source_file).name.removesuffix(".hdf5").removesuffix("_demo")
 SPLITS = ("train", "val")
 
 # Keys every version-1 manifest has; stage two relies on them.

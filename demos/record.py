@@ -124,8 +124,7 @@ def write_task_file(out_dir: Path, task: TaskInfo, demos: list[RawDemo], camera_
     from libero.libero.envs.bddl_utils import get_problem_info
 
     env_name = env_class_name(task)
-    # The instruction is the evaluator's (TaskInfo.language), so training and evaluation embed the same text.
-    problem_info = get_problem_info(str(task.bddl_file)) | {"language_instruction": task.language}
+    problem_info = get_problem_info(str(task.bddl_file))  # its language is the BDDL's, as LIBERO records it
     path = Path(out_dir) / f"{task.name}_demo.hdf5"
     write_libero_file(
         path, demos, env_name=env_name, problem_info=problem_info, bddl_file_name=str(task.bddl_file),

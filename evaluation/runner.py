@@ -12,7 +12,7 @@ import os
 import time
 from collections import deque
 from datetime import timedelta
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -170,6 +170,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         image_encoder, text_encoder = load_encoders(meta["encoders"], device,
                                                     meta["encoders"].get("compute_dtype", "auto"))
         agent = Agent(policy, image_encoder, text_encoder, device, ensemble_k=config.ensemble_k)
+        todo = instructed_as_trained(todo, meta)
         with EnvPool(min(config.num_envs, len(todo)), env_factory, config.reply_timeout_s) as pool, \
                 _Progress(len(todo), rank, world_size) as progress:
             def on_result(result: EpisodeResult) -> None:
@@ -187,6 +188,19 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     _write_json(out / "summary.json", summary)
     print(format_table(summary))
     return summary
+
+
+def instructed_as_trained(episodes: list[Episode], meta: dict) -> list[Episode]:
+    """Each episode with the instruction its task's training data gave it (the checkpoint's task -> instruction
+    table): LIBERO's `task.language` and the raw files' `problem_info` word many tasks differently (all of
+    libero_spatial's). A task the table lacks (never trained on, or a checkpoint without the table) keeps
+    LIBERO's `task.language`, and is named."""
+    trained = meta.get("cache", {}).get("instructions", {})
+    untrained = sorted({e.task_name for e in episodes if e.task_name not in trained})
+    if untrained:
+        print(f"[eval] no training instruction recorded for {len(untrained)} task(s), instructed with LIBERO's "
+              f"task.language: {', '.join(untrained)}", flush=True)
+    return [replace(e, language=trained.get(e.task_name, e.language)) for e in episodes]
 
 
 def _settings(config: EvalConfig) -> dict:

@@ -11,6 +11,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from cache_schemas.v1 import task_name
+
 # obs/<key>: trailing shape (None = any size) and dtype kind ("u" uint8 images, "f" float).
 OBS_ARRAYS = {
     "agentview_rgb": ((None, None, 3), "u"),
@@ -124,7 +126,7 @@ class LiberoFile:
 
     @property
     def task_name(self) -> str:
-        return self.path.name.removesuffix(".hdf5").removesuffix("_demo")
+        return task_name(self.path.name)
 
     def _error(self, demo: str, key: str, what: str) -> LiberoFormatError:
         where = "/".join(p for p in ("data", demo, key) if p)

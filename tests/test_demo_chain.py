@@ -14,11 +14,12 @@ from typer.testing import CliRunner
 
 from cache_schemas import open_cache
 from cli import app
+from model.io import load_policy
 from pipeline.encoders import load_image_encoder
 from pipeline.libero_hdf5 import FRAMES_SUFFIX, read_frames_file
 from pipeline.preprocess import preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
-from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, state_from_obs
+from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, state_from_obs, task_info
 
 pytestmark = pytest.mark.sim
 runner = CliRunner()
@@ -62,6 +63,11 @@ def test_three_stages_run_together(chain):
     assert len(results) == 1 and results[0]["init_index"] == 2 and results[0]["steps"] == 6
     assert results[0]["error"] is None and summary["suite"] == SUITE
     assert list((root / "eval").rglob("*.mp4"))
+    # The evaluator instructs the task as its training data did (the BDDL's words, not LIBERO's task.language).
+    _, meta = load_policy(root / "run" / "checkpoints" / "last", "cpu")
+    task = task_info(SUITE, 0)
+    assert meta["cache"]["instructions"] == {task.name: cache.instructions[0]} and cache.instructions[0] != task.language
+    assert "no training instruction" not in output
 
 
 def test_expert_frames_pretrain_the_encoder_the_cache_records(chain):

@@ -58,7 +58,8 @@ def test_recorded_file_has_the_raw_libero_layout(recorded):
         assert data.attrs["macros_image_convention"] == "opengl" and data.attrs["num_demos"] == 2
         assert data.attrs["total"] == 2 * T and data.attrs["env_name"] == "Libero_Tabletop_Manipulation"
         info = json.loads(data.attrs["problem_info"])
-        assert info["language_instruction"] == ("pick up the black bowl between the plate and the ramekin and "
+        # the BDDL's words, as LIBERO records them (its task.language says "pick up the black bowl ...")
+        assert info["language_instruction"] == ("pick the akita black bowl between the plate and the ramekin and "
                                                 "place it on the plate")
         assert info["problem_name"] == "libero_tabletop_manipulation"
         assert "(:goal" in data.attrs["bddl_file_content"]

@@ -85,6 +85,19 @@ def test_plan_and_rank_split_cover_every_pair_once():
     assert plan[0].stem == "libero_spatial_task00_init02"
 
 
+def test_episodes_get_the_instruction_their_task_was_trained_with(capsys):
+    from evaluation.runner import instructed_as_trained
+
+    plan = plan_episodes("libero_spatial", TASKS, first_init=0, count=2)
+    meta = {"cache": {"instructions": {"put_the_bowl": "put the akita bowl"}}}
+    episodes = instructed_as_trained(plan, meta)
+    assert [e.language for e in episodes] == ["put the akita bowl"] * 2 + ["open the drawer"] * 2
+    assert [e.key for e in episodes] == [e.key for e in plan]
+    said = capsys.readouterr().out
+    assert "open_drawer" in said and "put_the_bowl" not in said
+    assert [e.language for e in instructed_as_trained(plan, {})] == [e.language for e in plan]  # older checkpoints
+
+
 def test_results_log_appends_reads_back_and_survives_a_cut_line(tmp_path):
     log = ResultsLog(tmp_path / "results.jsonl")
     log.append(_result(0, 0, True))

@@ -345,3 +345,20 @@ def test_caches_of_another_schema_or_encoder_are_refused(cache_dir, tmp_path):
     other = edited_copy(cache_dir, tmp_path / "other", other_encoder)
     with pytest.raises(CacheError, match="other frozen encoders"):
         train(TrainConfig.preset("tiny", caches=[cache_dir, other], out=tmp_path / "r2", device="cpu"))
+
+
+def test_each_task_keeps_one_instruction_across_caches(cache_dir, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from training.data import task_instructions
+
+    cache = open_cache(cache_dir)
+    assert task_instructions([cache]) == {f"TASK_{t}_pick_thing_{t}": f"pick up thing {t} and place it"
+                                          for t in range(len(cache.instructions))}
+    reworded = edited_copy(cache_dir, tmp_path / "reworded", lambda m: None)
+    tasks = pq.read_table(reworded / "tasks.parquet")
+    words = ["pick thing 0 up"] + tasks.column("instruction").to_pylist()[1:]
+    pq.write_table(tasks.set_column(1, "instruction", pa.array(words)), reworded / "tasks.parquet")
+    with pytest.raises(CacheError, match="TASK_0_pick_thing_0 is instructed"):
+        Trainer(TrainConfig.preset("tiny", caches=[cache_dir, reworded], out=tmp_path / "r", device="cpu"))

@@ -70,6 +70,18 @@ def open_caches(paths: Sequence[Path]) -> list[Cache]:
     return caches
 
 
+def task_instructions(caches: Sequence[Cache]) -> dict[str, str]:
+    """Task name -> the instruction the caches embed for it, over all caches: what the evaluator must give the
+    policy. A task instructed differently by two caches is an error, since evaluation gives it one instruction."""
+    out: dict[str, str] = {}
+    for c in caches:
+        for name, text in c.task_instructions.items():
+            if out.setdefault(name, text) != text:
+                raise CacheError(f"task {name} is instructed {text!r} in {c.root} but {out[name]!r} in an earlier "
+                                 f"cache; caches trained together must agree on each task's instruction")
+    return out
+
+
 def pooled_stats(caches: Sequence[Cache]) -> dict:
     """Count-weighted pooling of the per-cache train statistics (exact mean and population variance)."""
     if len(caches) == 1:

@@ -26,7 +26,7 @@ from model.policy import WorldDiTPolicy
 from training.checkpoint import (CheckpointError, latest_checkpoint, load_checked, load_train_state,
                                  save_checkpoint)
 from training.config import RESUME_FIELDS, TrainConfig
-from training.data import Geometry, WindowIndex, encoder_key, open_caches, pooled_stats
+from training.data import Geometry, WindowIndex, encoder_key, open_caches, pooled_stats, task_instructions
 from training.loader import eval_batches, micro_batches
 from training.optim import build_ema, build_optimizer, build_scheduler
 from training.order import DataOrder, noise_seed
@@ -84,6 +84,7 @@ class Trainer:
 
         self.caches = open_caches(cfg.caches)
         self.encoders = self.caches[0].encoders
+        self.instructions = task_instructions(self.caches)
         self.index = WindowIndex(self.caches, Geometry(cfg.context_steps, cfg.horizon))
         self.order = DataOrder(self.index, cfg.shuffle, cfg.batch_size, cfg.grad_accum, cfg.seed,
                                self.dist.rank, self.dist.world, cfg.shuffle_episodes)
@@ -179,7 +180,7 @@ class Trainer:
             state["ema_n_averaged"] = int(self.ema.n_averaged)
         meta = {"train": self.cfg.to_dict(), "step": self.step, "epoch": epoch, "encoders": self.encoders,
                 "cache": {"schema_version": SCHEMA_VERSION, "suites": [c.suite for c in self.caches],
-                          "paths": [str(c.root) for c in self.caches]}}
+                          "paths": [str(c.root) for c in self.caches], "instructions": self.instructions}}
         return save_checkpoint(self.cfg.out, self.step, self.policy, self.ema, state, meta, self.cfg.keep)
 
     # ---- steps ------------------------------------------------------------------------------------------
