@@ -7,6 +7,9 @@ changes, and training reads each frame about C times per epoch for many epochs. 
 training loader 3.4x its rate here (crc32c runs at about the speed of the read itself); checking once costs
 the first epoch only. `worlddit inspect` checks every chunk at any time.
 
+At most a few hundred data files are open at once per process (`OpenFiles`, least recently used closed first):
+a libero_90 cache has about 16k of them (90 shards x 26 files x 7 arrays), beyond a common `ulimit -n` of 1024.
+
 It reads exactly the layout `v1.array_layout` declares, as the Zarr v3 sharding spec defines it: inner chunks of
 one frame encoded `bytes` (little endian) + `crc32c`, the index (offset, length as uint64 per chunk) `bytes` +
 `crc32c` at the end of each shard file. `open_frame_array` checks an array's metadata against that layout and
@@ -14,9 +17,12 @@ returns None for anything else, so the caller falls back to Zarr."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import resource
 import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import crc32c
@@ -33,6 +39,65 @@ def _crc_ok(data, stored: int) -> bool:
     return crc32c.crc32c(data) == stored
 
 
+class OpenFiles:
+    """This process's descriptors of shard data files, at most `limit` open; the least recently used idle one is
+    closed first, one in use by a read never (a closed descriptor's number could be reused by another file).
+    Keys are (reader, file): each reader sees the files as they were when it first opened them, as before."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self._fds: OrderedDict[tuple, int] = OrderedDict()
+        self._users: dict[tuple, int] = {}
+        self._lock = threading.Lock()
+        self._pid = os.getpid()
+
+    def acquire(self, key: tuple, path: str) -> int:
+        """The descriptor of `path` under `key` (opened read-only if not open), kept open until `release(key)`."""
+        with self._lock:
+            if os.getpid() != self._pid:  # forked: the inherited descriptors are the parent's to manage
+                for fd in self._fds.values():
+                    os.close(fd)
+                self._fds, self._users, self._pid = OrderedDict(), {}, os.getpid()
+            fd = self._fds.get(key)
+            if fd is None:
+                fd = self._fds[key] = os.open(path, os.O_RDONLY)
+            else:
+                self._fds.move_to_end(key)
+            self._users[key] = self._users.get(key, 0) + 1
+            if len(self._fds) > self.limit:
+                self._close_idle()
+            return fd
+
+    def release(self, key: tuple) -> None:
+        with self._lock:
+            if self._users[key] == 1:
+                del self._users[key]
+                if len(self._fds) > self.limit:
+                    self._close_idle()
+            else:
+                self._users[key] -= 1
+
+    def forget(self, reader) -> None:
+        """Close the descriptors of a reader that is gone."""
+        with self._lock:
+            for key in [k for k in self._fds if k[0] == reader and k not in self._users]:
+                os.close(self._fds.pop(key))
+
+    def __len__(self) -> int:
+        return len(self._fds)
+
+    def _close_idle(self) -> None:
+        """Down to the limit, oldest first, skipping those in use."""
+        excess = len(self._fds) - self.limit
+        for key in list(itertools.islice((k for k in self._fds if k not in self._users), excess)):
+            os.close(self._fds.pop(key))
+
+
+# half the soft limit on open files (the rest for everything else), at most 1024
+OPEN_FILES = OpenFiles(max(16, min(1024, resource.getrlimit(resource.RLIMIT_NOFILE)[0] // 2)))
+_readers = itertools.count()
+
+
 class FrameArray:
     """`array[a:b]` over the frame axis of one v1 frame array (read-only, one process: see `open_frame_array`)."""
 
@@ -43,39 +108,47 @@ class FrameArray:
         self.frames_per_file = meta["chunk_grid"]["configuration"]["chunk_shape"][0]
         self.frame_shape = self.shape[1:]
         self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
-        self._files: dict[int, tuple[int, int | None, np.ndarray]] = {}  # file -> (fd, base offset, index)
-        self._lock = threading.Lock()  # reads (pread) are thread-safe; opening a file once needs the lock
+        # data file -> (base offset, index): base is the offset of its frame 0 when all its frames are present,
+        # of the right size and back to back (as v1 writes them), and then the index is not kept
+        self._layouts: dict[int, tuple[int | None, np.ndarray | None]] = {}
+        self._lock = threading.Lock()  # reads (pread) are thread-safe; reading a file's index once needs the lock
         self._verified = np.zeros(self.shape[0], bool)  # frames whose crc32c this reader has checked
+        self._reader = next(_readers)
+        self._inner_key = "/0" * len(self.frame_shape)  # the chunk key of a data file: c/<n>/0/0...
 
     def __del__(self):
-        for fd, _, _ in getattr(self, "_files", {}).values():
-            os.close(fd)
+        OPEN_FILES.forget(getattr(self, "_reader", None))
 
-    def _file(self, n: int) -> tuple[int, int | None, np.ndarray]:
-        """(fd, base, index) of shard file n; base is the offset of its frame 0 when all its frames are
-        present, of the right size and back to back (as v1 writes them), else None."""
-        with self._lock:
-            if n not in self._files:
-                self._files[n] = self._open(n)
-            return self._files[n]
+    def _data_file(self, n: int) -> str:
+        return f"{self.path}/c/{n}{self._inner_key}"
 
-    def _open(self, n: int) -> tuple[int, int | None, np.ndarray]:
-        path = self.path / "c" / "/".join([str(n)] + ["0"] * len(self.frame_shape))
+    def _acquire(self, n: int) -> tuple[int, int | None, np.ndarray | None]:
+        """(fd, base, index) of data file n; its descriptor stays open until `OPEN_FILES.release((reader, n))`."""
         try:
-            fd = os.open(path, os.O_RDONLY)
+            fd = OPEN_FILES.acquire((self._reader, n), self._data_file(n))
         except FileNotFoundError:
-            raise CacheError(f"{path}: data file missing (would read back as zeros)") from None
+            raise CacheError(f"{self._data_file(n)}: data file missing (would read back as zeros)") from None
+        layout = self._layouts.get(n)
+        if layout is None:
+            try:
+                with self._lock:
+                    layout = self._layouts.setdefault(n, self._layout(n, fd))
+            except CacheError:
+                OPEN_FILES.release((self._reader, n))
+                raise
+        return (fd, *layout)
+
+    def _layout(self, n: int, fd: int) -> tuple[int | None, np.ndarray | None]:
         frames = self.frames_per_file  # the index spans the whole shard shape, even for the last, partial file
         size = frames * 16 + 4
         raw = os.pread(fd, size, os.fstat(fd).st_size - size)
         if len(raw) != size or not _crc_ok(memoryview(raw)[:-4], int.from_bytes(raw[-4:], "little")):
-            os.close(fd)
-            raise CacheError(f"{path}: shard index damaged (crc32c mismatch)")
+            raise CacheError(f"{self._data_file(n)}: shard index damaged (crc32c mismatch)")
         index = np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
         present = index[:min(frames, self.shape[0] - n * frames)]  # the last file's tail holds no frames
         regular = ((present[:, 0] != _MISSING).all() and (present[:, 1] == self.frame_bytes + 4).all()
                    and (np.diff(present[:, 0].astype(np.int64)) == self.frame_bytes + 4).all())
-        return fd, int(present[0, 0]) if regular and len(present) else None, index
+        return (int(present[0, 0]), None) if regular and len(present) else (None, index)
 
     def __getitem__(self, key: slice) -> np.ndarray:
         start, stop, step = key.indices(self.shape[0])
@@ -97,16 +170,19 @@ class FrameArray:
         while f < stop:
             n, first = divmod(f, self.frames_per_file)
             count = min(stop - f, self.frames_per_file - first)
-            fd, base, index = self._file(n)
             rows = range(f - start, f - start + count)
-            if base is not None:  # one call, offsets by arithmetic
-                self._preadv(fd, [b for i in rows for b in (flat[i], crc_bytes[i])], base + first * step)
-            else:
-                offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
-                if (offsets == _MISSING).any() or (lengths != step).any():
-                    raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
-                for i, offset in zip(rows, offsets.tolist()):
-                    self._preadv(fd, [flat[i], crc_bytes[i]], offset)
+            fd, base, index = self._acquire(n)
+            try:
+                if base is not None:  # one call, offsets by arithmetic
+                    self._preadv(fd, [b for i in rows for b in (flat[i], crc_bytes[i])], base + first * step)
+                else:
+                    offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
+                    if (offsets == _MISSING).any() or (lengths != step).any():
+                        raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
+                    for i, offset in zip(rows, offsets.tolist()):
+                        self._preadv(fd, [flat[i], crc_bytes[i]], offset)
+            finally:
+                OPEN_FILES.release((self._reader, n))
             f += count
         for i in np.flatnonzero(~self._verified[start:stop]).tolist():
             if not _crc_ok(flat[i], int(crcs[i])):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import subprocess
@@ -305,6 +306,32 @@ def test_torchrun_ranks_write_disjoint_shards_identically(raw_suite, tiny_encode
     assert tree_bytes(out) == tree_bytes(built)
 
 
+def test_shard_reader_keeps_few_files_open(raw_suite, tiny_encoders, tmp_path, monkeypatch):
+    """A libero_90 cache has ~16k data files; a reader over all of them must stay under `ulimit -n`."""
+    from cache_schemas import shard_reader
+
+    monkeypatch.setattr(v1, "FRAMES_PER_FILE", 4)
+    assert build(raw_suite, tmp_path / "c", tiny_encoders, "--episodes-per-shard", "14").exit_code == 0
+    files = shard_reader.OpenFiles(limit=3)
+    monkeypatch.setattr(shard_reader, "OPEN_FILES", files)
+    cache = open_cache(tmp_path / "c")
+    arrays = [cache.array(0, name) for name in v1.FRAME_ARRAY_NAMES]
+    n = arrays[0].shape[0]
+    first = [a[0:n] for a in arrays]  # every file of every array, 7 x ceil(n / 4) of them
+    assert n > 8 and len(files) == 3
+    for a in arrays[:4]:
+        a._acquire(0)
+    assert len(files) == 4  # a descriptor in use is never closed, even past the limit
+    for a in arrays[:4]:
+        files.release((a._reader, 0))
+    assert len(files) == 3
+    for a, frames in zip(arrays, first):  # read again through reopened descriptors: the same frames
+        np.testing.assert_array_equal(a[0:n], frames)
+    del cache, arrays, a
+    gc.collect()
+    assert len(files) == 0  # a reader that is gone closes its descriptors
+
+
 def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_encoders, tmp_path, monkeypatch):
     import zarr
 
@@ -345,7 +372,8 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
     index[[0, 1], 0] = a1, a0
     file.write_bytes(bytes(body) + index.tobytes() + real_crc(index.tobytes()).to_bytes(4, "little"))
     swapped = open_frame_array(ee)
-    assert swapped._file(0)[1] is None  # irregular: no offset arithmetic
+    assert swapped._acquire(0)[1] is None  # irregular: no offset arithmetic
+    shard_reader.OPEN_FILES.release((swapped._reader, 0))
     np.testing.assert_array_equal(swapped[0:8], before)
     np.testing.assert_array_equal(zarr.open_array(ee, mode="r")[0:8], before)
     path = cache.shard_dir(0) / "image_tokens" / "primary"
