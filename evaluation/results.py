@@ -37,7 +37,7 @@ class EpisodeResult:
     success: bool
     steps: int  # policy steps executed (settle steps not counted)
     seconds: float  # wall clock, reset included
-    error: Optional[str] = None  # worker crash or simulator fault; such an episode counts as a failure
+    error: Optional[str] = None  # worker crash or simulator fault: a failure until --resume reruns it
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -87,7 +87,9 @@ class ResultsLog:
         return list(results.values())
 
     def finished(self) -> set[tuple[str, int, int]]:
-        return {r.key for r in self.read()}
+        """Episodes a resumed run skips: not those that ended in an error (a dead worker, an EGL fault), which
+        says nothing of the policy; they run again and their new line wins."""
+        return {r.key for r in self.read() if r.error is None}
 
     def append(self, result: EpisodeResult) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,4 +145,6 @@ def format_table(summary: dict) -> str:
     lines += ["-" * 72, f"{summary['suite']}: mean success {pct(summary['mean_success_rate']).strip()} over "
                         f"{len(summary['tasks'])} tasks, {summary['episodes']}/{summary['planned']} episodes, "
                         f"{summary['errors']} errors"]
+    if summary["errors"]:
+        lines.append(f"{summary['errors']} episodes ended in an error and count as failures; --resume runs them again")
     return "\n".join(lines)

@@ -158,9 +158,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     finished = log.finished()
     todo = [e for e in shard(plan, rank, world_size) if e.key not in finished]
 
-    device = resolve_device(config.device)
-    if device.type == "cuda" and device.index is None:
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    device = resolve_device(config.device)  # this rank's GPU under torchrun
     if todo:
         policy, meta = load_policy(config.checkpoint, device)
         if "encoders" not in meta:

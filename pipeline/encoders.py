@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import os
 from pathlib import Path
 
 import torch
@@ -31,11 +32,16 @@ class EncoderMismatchError(RuntimeError):
 
 
 def resolve_device(device: str) -> torch.device:
+    """auto -> cuda if available, else cpu; a bare cuda is this process's GPU, LOCAL_RANK under torchrun (so
+    the ranks of a cache build or an evaluation do not all land on GPU 0)."""
     if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeError(f"--device {device} asked for, but CUDA is not available")
-    return torch.device(device)
+    resolved = torch.device(device)
+    if resolved.type == "cuda" and resolved.index is None:
+        resolved = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return resolved
 
 
 def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:

@@ -69,7 +69,9 @@ class MaskedAutoencoder(nn.Module):
         x = enc._pos_embed(enc.patch_embed(images))  # (B, 1 + N, D): CLS first, position embeddings added
         b, n = x.shape[0], x.shape[1] - 1
         keep = int(round(n * (1 - mask_ratio)))
-        order = torch.rand(b, n, generator=generator, device=x.device).argsort(dim=1)
+        # drawn on the generator's device (a CPU generator seeds CPU and CUDA runs alike), then moved
+        noise = torch.rand(b, n, generator=generator, device=generator.device if generator else x.device)
+        order = noise.to(x.device).argsort(dim=1)
         visible = order[:, :keep]
         x = torch.cat([x[:, :1], x[:, 1:].gather(1, visible[..., None].expand(-1, -1, x.shape[-1]))], dim=1)
         x = enc.norm(enc.blocks(enc.norm_pre(x)))

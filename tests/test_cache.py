@@ -306,6 +306,15 @@ def test_torchrun_ranks_write_disjoint_shards_identically(raw_suite, tiny_encode
     assert tree_bytes(out) == tree_bytes(built)
 
 
+def test_each_torchrun_rank_encodes_on_its_own_gpu(monkeypatch):
+    from pipeline.encoders import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # torch.device needs no GPU to be named
+    monkeypatch.setenv("LOCAL_RANK", "3")
+    assert resolve_device("auto") == resolve_device("cuda") == torch.device("cuda", 3)
+    assert resolve_device("cuda:1") == torch.device("cuda", 1) and resolve_device("cpu") == torch.device("cpu")
+
+
 def test_shard_reader_keeps_few_files_open(raw_suite, tiny_encoders, tmp_path, monkeypatch):
     """A libero_90 cache has ~16k data files; a reader over all of them must stay under `ulimit -n`."""
     from cache_schemas import shard_reader

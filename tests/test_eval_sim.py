@@ -154,6 +154,11 @@ def test_faults_mark_their_episode_and_the_run_goes_on(checkpoint, tmp_path, mon
     # the replacement worker ran the next episode, up to its own fault
     assert diverged["init_index"] == 1 and diverged["steps"] == 1 and "SimulationUnstable" in diverged["error"]
     assert summary["errors"] == 2 and summary["episodes"] == 2 and summary["mean_success_rate"] == 0.0
+    # an error says nothing of the policy: a resumed run (without the faults) plays both episodes again
+    summary = evaluate(_config(checkpoint, out, episodes_per_task=2, resume=True))
+    rerun = sorted((line["init_index"], line["error"]) for line in _lines(out / "results.jsonl")[2:])
+    assert rerun == [(0, None), (1, None)]
+    assert summary["errors"] == 0 and summary["episodes"] == 2
 
 
 def test_a_checkpoint_whose_encoders_differ_is_refused(checkpoint, tmp_path):

@@ -115,6 +115,7 @@ def test_results_log_appends_reads_back_and_survives_a_cut_line(tmp_path):
         results = {r.key: r for r in log.read()}
     assert set(results) == {("libero_spatial", 0, i) for i in range(3)}
     assert results[("libero_spatial", 0, 0)].success is False
+    assert log.finished() == {("libero_spatial", 0, 0), ("libero_spatial", 0, 2)}  # the errored one runs again
 
 
 def test_summary_counts_errors_as_failures_and_averages_tasks():
@@ -127,7 +128,7 @@ def test_summary_counts_errors_as_failures_and_averages_tasks():
     assert (t0["success_rate"], t0["errors"], t3["success_rate"], t3["episodes"]) == (0.75, 1, 0.5, 2)
     assert s["mean_success_rate"] == pytest.approx((0.75 + 0.5) / 2)
     table = format_table(s)
-    assert "75.0%" in table and "mean success 62.5%" in table
+    assert "75.0%" in table and "mean success 62.5%" in table and "--resume runs them again" in table
 
 
 def test_out_dir_guard(tmp_path):
