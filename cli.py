@@ -181,6 +181,10 @@ def eval_(
     mcap: bool = typer.Option(False, help="Write an MCAP per episode (cameras, actions, state, chunks)."),
     resume: bool = typer.Option(False, help="Continue the run in --out, skipping finished episodes."),
     ensemble_k: float = typer.Option(ENSEMBLE_K, help="Temporal ensembling weights exp(-k i), i = 0 the oldest."),
+    image_weights: Optional[Path] = typer.Option(None, help="The checkpoint's image-encoder weights file, if it "
+                                                 "moved since training (its recorded checksum is checked)."),
+    text_encoder: Optional[str] = typer.Option(None, help="The checkpoint's text encoder (save_pretrained dir), "
+                                               "if it moved since training (checksum checked)."),
 ) -> None:
     """Stage three: closed-loop LIBERO rollouts, success per task and suite mean (torchrun splits episodes)."""
     from evaluation.runner import EvalConfig, evaluate
@@ -188,7 +192,7 @@ def eval_(
     evaluate(EvalConfig(
         checkpoint=checkpoint, suite=suite, out=out, tasks=_ints(tasks), episodes_per_task=episodes_per_task,
         first_init=first_init, num_envs=num_envs, max_steps=max_steps, device=device, video=video, mcap=mcap,
-        resume=resume, ensemble_k=ensemble_k,
+        resume=resume, ensemble_k=ensemble_k, image_weights=image_weights, text_encoder=text_encoder,
     ))
 
 

@@ -44,6 +44,8 @@ class EvalConfig:
     mcap: bool = False
     resume: bool = False
     ensemble_k: float = ENSEMBLE_K
+    image_weights: Optional[Path] = None  # where the checkpoint's image-encoder weights file is now, if moved
+    text_encoder: Optional[str] = None  # where its text encoder (save_pretrained dir or hub id) is now, if moved
     reply_timeout_s: float = field(default=600.0, repr=False)  # a worker silent this long is replaced
 
 
@@ -166,7 +168,8 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
                              f"image/text features it was trained on cannot be rebuilt; save it with stage two")
         # The compute dtype the cache was encoded with, so live tokens match the training features.
         image_encoder, text_encoder = load_encoders(meta["encoders"], device,
-                                                    meta["encoders"].get("compute_dtype", "auto"))
+                                                    meta["encoders"].get("compute_dtype", "auto"),
+                                                    config.image_weights, config.text_encoder)
         agent = Agent(policy, image_encoder, text_encoder, device, ensemble_k=config.ensemble_k)
         todo = instructed_as_trained(todo, meta)
         with EnvPool(min(config.num_envs, len(todo)), env_factory, config.reply_timeout_s) as pool, \
@@ -213,6 +216,7 @@ def _settings(config: EvalConfig) -> dict:
     settings["checkpoint"] = str(Path(config.checkpoint).resolve())
     settings["weights_sha256"] = _sha256(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
     settings["out"] = str(config.out)
+    settings["image_weights"] = config.image_weights and str(config.image_weights)
     settings["max_steps"] = config.max_steps or MAX_POLICY_STEPS[config.suite]
     return settings
 

@@ -179,13 +179,16 @@ def load_text_encoder(name: str = TEXT_ENCODER_DEFAULT, random: bool = False,
     return TextEncoder(model, tokenizer, identity, device)
 
 
-def load_encoders(identity: dict, device: str | torch.device = "cpu",
-                  dtype: str | torch.dtype = "auto") -> tuple[ImageEncoder, TextEncoder]:
-    """Rebuild the encoders a cache/checkpoint names (`{"image": ..., "text": ...}`) and verify their weights."""
+def load_encoders(identity: dict, device: str | torch.device = "cpu", dtype: str | torch.dtype = "auto",
+                  image_weights: Path | None = None, text_encoder: str | None = None,
+                  ) -> tuple[ImageEncoder, TextEncoder]:
+    """Rebuild the encoders a cache/checkpoint names (`{"image": ..., "text": ...}`) and verify their weights.
+    `image_weights` / `text_encoder` stand in for the recorded weights file / text encoder when those have moved
+    (another machine); the recorded checksums still decide."""
     img, txt = identity["image"], identity["text"]
-    image = load_image_encoder(img["name"], weights=img.get("file"), random=img["source"] == "random",
-                               device=device, dtype=dtype)
-    text = load_text_encoder(txt["name"], random=txt["source"] == "random", device=image.device)
+    image = load_image_encoder(img["name"], weights=image_weights or img.get("file"),
+                               random=img["source"] == "random", device=device, dtype=dtype)
+    text = load_text_encoder(text_encoder or txt["name"], random=txt["source"] == "random", device=image.device)
     for kind, want, got in (("image", img, image.identity), ("text", txt, text.identity)):
         if want["checksum"] != got["checksum"]:
             raise EncoderMismatchError(

@@ -177,6 +177,30 @@ def test_a_checkpoint_whose_encoders_differ_is_refused(checkpoint, tmp_path):
         evaluate(_config(altered, tmp_path / "run2"))
 
 
+def test_encoders_moved_since_training_are_given_to_eval_and_checked(checkpoint, tmp_path):
+    from pipeline.encoders import EncoderMismatchError, EncoderWeightsNotFound
+
+    meta = json.loads((checkpoint / "config.json").read_text())
+    image_file, text_dir = meta["encoders"]["image"]["file"], meta["encoders"]["text"]["name"]
+    moved = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, moved)
+    meta["encoders"]["image"]["file"] = str(tmp_path / "gone" / "vit.safetensors")
+    meta["encoders"]["text"]["name"] = str(tmp_path / "gone" / "text")
+    (moved / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(EncoderWeightsNotFound):
+        evaluate(_config(moved, tmp_path / "run"))
+    weights = shutil.copy(image_file, tmp_path / "vit.safetensors")
+    text_dir = shutil.copytree(text_dir, tmp_path / "text")
+    summary = evaluate(_config(moved, tmp_path / "run2", max_steps=1, episodes_per_task=1,
+                               image_weights=weights, text_encoder=str(text_dir)))
+    assert summary["episodes"] == 1 and summary["errors"] == 0
+    other = tmp_path / "other.safetensors"  # the same model with other weights: refused by checksum
+    from safetensors.torch import load_file, save_file
+    save_file({k: v + 1 for k, v in load_file(weights).items()}, str(other))
+    with pytest.raises(EncoderMismatchError, match="image encoder"):
+        evaluate(_config(moved, tmp_path / "run3", image_weights=other, text_encoder=str(text_dir)))
+
+
 class InstantEnv:
     """No simulator: init state i succeeds after 1 + i steps (for the torchrun split, where only logic counts)."""
 
