@@ -37,6 +37,7 @@ pretrain:
 finetune:
 	$(WORLDDIT) train --cache $(CACHE) --out runs/$(SUITE)-finetune --preset paper-finetune --init $(PRETRAIN_CKPT) --resume
 
+# Evaluates $(RUN) (`make train`); after `make finetune`: CKPT=runs/$(SUITE)-finetune/checkpoints/last.
 eval:
 	$(WORLDDIT) eval $(CKPT) --suite $(SUITE) --out $(EVAL_OUT)
 

@@ -88,7 +88,7 @@ def pretrain_encoder(
 # ---- network (issue 3): `params` -------------------------------------------------------------------------
 @app.command()
 def params(
-    preset: str = typer.Option("paper", help="Network preset: paper | tiny."),
+    preset: str = typer.Option("paper", help="Network preset: paper | demo | tiny."),
     as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON."),
 ) -> None:
     """Parameters per module, trainable and frozen, beside the paper's 135.107M trainable / 399.084M total."""

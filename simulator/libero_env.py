@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from simulator.protocol import (
-    CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, MAX_POLICY_STEPS, SETTLE_ACTION, SETTLE_STEPS,
+    CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, IMAGE_CONVENTION, MAX_POLICY_STEPS, SETTLE_ACTION, SETTLE_STEPS,
 )
 from simulator.tasks import TaskInfo, init_states, task_info
 
@@ -40,6 +40,12 @@ class LiberoEnv:
 
     def __init__(self, suite: str, task_index: int, camera_size: int = CAMERA_SIZE, render: bool = True):
         from libero.libero.envs.env_wrapper import ControlEnv
+        from robosuite import macros
+
+        if macros.IMAGE_CONVENTION != IMAGE_CONVENTION:  # a macros_private.py can change it
+            raise RuntimeError(f"robosuite renders in the {macros.IMAGE_CONVENTION!r} image convention "
+                               f"(robosuite.macros.IMAGE_CONVENTION), but the protocol and LIBERO's data use "
+                               f"{IMAGE_CONVENTION!r}: set it back in robosuite's macros_private.py")
 
         self.suite = suite
         self.task: TaskInfo = task_info(suite, task_index)

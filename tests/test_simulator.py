@@ -48,10 +48,13 @@ def test_suites_and_tasks():
     assert init_states("libero_spatial", 0).shape[0] == INIT_STATES_PER_TASK
 
 
-def test_image_convention_is_robosuites():
+def test_image_convention_is_robosuites(monkeypatch):
     from robosuite import macros
 
     assert macros.IMAGE_CONVENTION == IMAGE_CONVENTION == "opengl"
+    monkeypatch.setattr(macros, "IMAGE_CONVENTION", "opencv")  # as a macros_private.py may set it
+    with pytest.raises(RuntimeError, match="'opencv' image convention"):
+        LiberoEnv("libero_spatial", 0, render=False)
 
 
 @pytest.fixture(scope="module")
