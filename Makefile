@@ -73,6 +73,7 @@ endif
 # Training length and batch: empty keeps the `demo` training preset's (training/config.py), the one place they are set.
 DEMO_STEPS      ?=
 DEMO_BATCH      ?=
+DEMO_SEED       ?= 0
 DEMO_EVAL_ENVS  ?= 2
 DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
@@ -103,7 +104,7 @@ demo:
 	    --out $(DEMO)/cache_$$set $(DEMO_ENC) --val-fraction 0.05 --overwrite || exit 1; done
 	@echo "== 4/6 stage two: train"
 	$(WORLDDIT) train $(foreach s,$(DEMO_SETS),--cache $(DEMO)/cache_$(s)) \
-	    --out $(DEMO)/run --preset demo \
+	    --out $(DEMO)/run --preset demo --seed $(DEMO_SEED) \
 	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
 	$(DEMO_EVAL) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
