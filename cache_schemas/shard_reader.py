@@ -7,8 +7,9 @@ changes, and training reads each frame about C times per epoch for many epochs. 
 training loader 3.4x its rate here (crc32c runs at about the speed of the read itself); checking once costs
 the first epoch only. `worlddit inspect` checks every chunk at any time.
 
-At most a few hundred data files are open at once per process (`OpenFiles`, least recently used closed first):
-a libero_90 cache has about 16k of them (90 shards x 26 files x 7 arrays), beyond a common `ulimit -n` of 1024.
+At most half the open-file soft limit (up to 1024) of data files are open at once per process (`OpenFiles`,
+least recently used closed first): a libero_90 cache has about 16k of them (90 shards x 26 files x 7 arrays),
+beyond a common `ulimit -n` of 1024.
 
 It reads exactly the layout `v1.array_layout` declares, as the Zarr v3 sharding spec defines it: inner chunks of
 one frame encoded `bytes` (little endian) + `crc32c`, the index (offset, length as uint64 per chunk) `bytes` +
@@ -48,6 +49,7 @@ class OpenFiles:
         self.limit = limit
         self._fds: OrderedDict[tuple, int] = OrderedDict()
         self._users: dict[tuple, int] = {}
+        self._gone: list = []  # readers garbage-collected since the last call
         self._lock = threading.Lock()
         self._pid = os.getpid()
 
@@ -58,6 +60,7 @@ class OpenFiles:
                 for fd in self._fds.values():
                     os.close(fd)
                 self._fds, self._users, self._pid = OrderedDict(), {}, os.getpid()
+            self._close_gone()
             fd = self._fds.get(key)
             if fd is None:
                 fd = self._fds[key] = os.open(path, os.O_RDONLY)
@@ -78,13 +81,22 @@ class OpenFiles:
                 self._users[key] -= 1
 
     def forget(self, reader) -> None:
-        """Close the descriptors of a reader that is gone."""
-        with self._lock:
-            for key in [k for k in self._fds if k[0] == reader and k not in self._users]:
-                os.close(self._fds.pop(key))
+        """A reader is gone: its descriptors close at the next call. Called from `__del__`, so it takes no lock
+        (a garbage collection can run inside this thread's locked section)."""
+        self._gone.append(reader)
 
     def __len__(self) -> int:
-        return len(self._fds)
+        with self._lock:
+            self._close_gone()
+            return len(self._fds)
+
+    def _close_gone(self) -> None:
+        gone = set()
+        while self._gone:
+            gone.add(self._gone.pop())
+        if gone:
+            for key in [k for k in self._fds if k[0] in gone]:
+                os.close(self._fds.pop(key))
 
     def _close_idle(self) -> None:
         """Down to the limit, oldest first, skipping those in use."""
@@ -132,7 +144,7 @@ class FrameArray:
         if layout is None:
             try:
                 with self._lock:
-                    layout = self._layouts.setdefault(n, self._layout(n, fd))
+                    layout = self._layouts.get(n) or self._layouts.setdefault(n, self._layout(n, fd))
             except CacheError:
                 OPEN_FILES.release((self._reader, n))
                 raise
