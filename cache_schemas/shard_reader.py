@@ -140,15 +140,15 @@ class FrameArray:
             fd = OPEN_FILES.acquire((self._reader, n), self._data_file(n))
         except FileNotFoundError:
             raise CacheError(f"{self._data_file(n)}: data file missing (would read back as zeros)") from None
-        layout = self._layouts.get(n)
-        if layout is None:
+        if n not in self._layouts:
             try:
                 with self._lock:
-                    layout = self._layouts.get(n) or self._layouts.setdefault(n, self._layout(n, fd))
+                    if n not in self._layouts:  # another thread may have read it meanwhile
+                        self._layouts[n] = self._layout(n, fd)
             except CacheError:
                 OPEN_FILES.release((self._reader, n))
                 raise
-        return (fd, *layout)
+        return (fd, *self._layouts[n])
 
     def _layout(self, n: int, fd: int) -> tuple[int | None, np.ndarray | None]:
         frames = self.frames_per_file  # the index spans the whole shard shape, even for the last, partial file

@@ -53,11 +53,6 @@ EPISODE_COLUMNS = {"episode_index": "int64", "shard": "int64", "offset": "int64"
                    "task_index": "int64", "source_file": "string", "demo_key": "string", "split": "string"}
 WINDOW_COLUMNS = {"window_index": "int64", "episode_index": "int64", "start": "int64", "split": "string"}
 TASK_COLUMNS = {"task_index": "int64", "instruction": "string"}
-
-
-def task_name(source_file: str) -> str:
-    """The LIBERO task name of a raw task file `<TASK_NAME>_demo.hdf5` (an episodes row's `source_file`)."""
-    return Path(source_file).name.removesuffix(".hdf5").removesuffix("_demo")
 SPLITS = ("train", "val")
 
 # Keys every version-1 manifest has; stage two relies on them.
@@ -83,6 +78,11 @@ def target_subgrid(rgb_target: dict, per_camera: int) -> list[int]:
         raise ValueError(f"a {side}x{side} RGB grid (rows {sub}) is not part of the cache's (rows {rows})")
     at = [rows.index(r) for r in sub]
     return [i * len(rows) + j for i in at for j in at]
+
+
+def task_name(source_file: str) -> str:
+    """The LIBERO task name of a raw task file `<TASK_NAME>_demo.hdf5` (an episodes row's `source_file`)."""
+    return Path(source_file).name.removesuffix(".hdf5").removesuffix("_demo")
 
 
 def shard_name(shard: int) -> str:
