@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 from pipeline.build import CacheConfig, build_cache
-from pipeline.encoders import load_image_encoder, resolve_device, resolve_dtype
+from common.devices import resolve_device
+from pipeline.encoders import load_image_encoder, resolve_dtype
 from pipeline.libero_hdf5 import LiberoFile, find_task_files
 from pipeline.preprocess import preprocess_frames
 from pipeline.synthetic import make_raw_suite

@@ -32,7 +32,8 @@ from evaluation.runner import run_episodes  # noqa: E402
 from evaluation.workers import EnvPool, SimulatorEnv  # noqa: E402
 from model.config import WorldDiTConfig  # noqa: E402
 from model.policy import WorldDiTPolicy  # noqa: E402
-from pipeline.encoders import IMAGE_ENCODER_DEFAULT, load_image_encoder, load_text_encoder, resolve_device  # noqa
+from common.devices import resolve_device  # noqa: E402
+from pipeline.encoders import IMAGE_ENCODER_DEFAULT, load_image_encoder, load_text_encoder  # noqa
 from pipeline.tiny_encoders import save_tiny_encoders  # noqa: E402
 from simulator import list_tasks  # noqa: E402
 from simulator.protocol import EXECUTED_ACTIONS, MAX_POLICY_STEPS  # noqa: E402

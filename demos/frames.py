@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ConfigError
 from demos.record import (
     EPISODES_DIR, claim_episode_dir, config_record, episode_file, find_plan, finished_run, load_episode_file,
     requested_init_states, run_per_task, save_episode_file,
@@ -68,7 +69,7 @@ def record_frames(cfg: DemoFramesConfig) -> dict:
         return done
     init_indices = requested_init_states(cfg.first_init, cfg.episodes)
     if cfg.stride < 1:
-        raise ValueError(f"stride must be >= 1, got {cfg.stride}")
+        raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
     out.mkdir(parents=True, exist_ok=True)
     claim_episode_dir(out, {"suite": cfg.suite, "stride": cfg.stride, "steps_after_success": cfg.steps_after_success})
     run_per_task(_render_init_states, cfg, init_indices)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ConfigError
 from demos.expert import GraspPlan, PickPlaceExpert
 from pipeline.libero_hdf5 import RawDemo, write_libero_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, TaskInfo, frames_from_obs, state_from_obs, task_info
@@ -172,7 +173,7 @@ def claim_episode_dir(out: Path, settings: dict) -> None:
     other settings is an error, so a resumed run never mixes two settings."""
     settings_file = Path(out) / EPISODES_DIR / "settings.json"
     if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
-        raise ValueError(f"{out} holds episodes of an interrupted run with other settings "
+        raise ConfigError(f"{out} holds episodes of an interrupted run with other settings "
                          f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
     settings_file.parent.mkdir(parents=True, exist_ok=True)
     settings_file.write_text(json.dumps(settings))
@@ -250,7 +251,7 @@ def finished_run(summary_file: Path, cfg, tool: str) -> dict | None:
     missing = [t["file"] for t in done["tasks"].values() if "file" in t and not Path(t["file"]).is_file()]
     if not same or missing:
         why = f"missing files {missing}" if same else f"other settings ({done['config']})"
-        raise ValueError(f"{summary_file.parent} holds a finished {tool} run with {why}; use another --out or "
+        raise ConfigError(f"{summary_file.parent} holds a finished {tool} run with {why}; use another --out or "
                          f"delete {summary_file.parent}")
     print(f"[{tool}] {summary_file.parent} already holds this run ({summary_file.name}); nothing to do "
           f"(delete the directory to run again)", flush=True)
@@ -260,7 +261,7 @@ def finished_run(summary_file: Path, cfg, tool: str) -> dict | None:
 def requested_init_states(first_init: int, episodes: int) -> list[int]:
     """Init states first_init .. first_init + episodes - 1 of every task, checked against the task's count."""
     if first_init < 0 or first_init + episodes > INIT_STATES_PER_TASK:
-        raise ValueError(f"init states {first_init}..{first_init + episodes - 1} requested; "
+        raise ConfigError(f"init states {first_init}..{first_init + episodes - 1} requested; "
                          f"each task has 0..{INIT_STATES_PER_TASK - 1}")
     return list(range(first_init, first_init + episodes))
 

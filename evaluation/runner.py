@@ -18,6 +18,7 @@ from typing import Callable, Optional
 
 import torch
 
+from common.errors import ConfigError, UserError
 from evaluation.agent import Agent
 from evaluation.recording import open_recorders
 from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
@@ -58,7 +59,7 @@ class _Running:
     acting: bool = False  # False while its reset is outstanding
 
 
-class BrokenSetup(RuntimeError):
+class BrokenSetup(UserError, RuntimeError):
     """Many episodes in a row ended in an error: the setup is broken (rendering, assets, memory), not an episode."""
 
 
@@ -142,7 +143,8 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
 
 def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Optional[dict]:
     """Evaluate a checkpoint; returns the summary on rank 0 (None on other ranks)."""
-    from pipeline.encoders import load_encoders, resolve_device
+    from common.devices import resolve_device
+    from pipeline.encoders import load_encoders
     from simulator import list_tasks
 
     rank, world_size = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
@@ -164,7 +166,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     if todo:
         policy, meta = load_policy(config.checkpoint, device)
         if "encoders" not in meta:
-            raise ValueError(f"{config.checkpoint}: its config.json names no frozen encoders ('encoders'), so the "
+            raise ConfigError(f"{config.checkpoint}: its config.json names no frozen encoders ('encoders'), so the "
                              f"image/text features it was trained on cannot be rebuilt; save it with stage two")
         # The compute dtype the cache was encoded with, so live tokens match the training features.
         image_encoder, text_encoder = load_encoders(meta["encoders"], device,
@@ -206,12 +208,12 @@ def instructed_as_trained(episodes: list[Episode], meta: dict) -> list[Episode]:
 
 def _settings(config: EvalConfig) -> dict:
     if config.suite not in SUITES:
-        raise ValueError(f"unknown suite {config.suite!r}; expected one of {', '.join(SUITES)}")
+        raise ConfigError(f"unknown suite {config.suite!r}; expected one of {', '.join(SUITES)}")
     last = config.first_init + config.episodes_per_task
     if config.first_init < 0 or config.episodes_per_task < 1 or last > INIT_STATES_PER_TASK:
-        raise ValueError(f"init states {config.first_init}..{last - 1} outside 0..{INIT_STATES_PER_TASK - 1}")
+        raise ConfigError(f"init states {config.first_init}..{last - 1} outside 0..{INIT_STATES_PER_TASK - 1}")
     if config.num_envs < 1 or (config.max_steps is not None and config.max_steps < 1):
-        raise ValueError("--num-envs and --max-steps must be >= 1")
+        raise ConfigError("--num-envs and --max-steps must be >= 1")
     settings = {k: v for k, v in asdict(config).items() if k != "reply_timeout_s"}
     settings["checkpoint"] = str(Path(config.checkpoint).resolve())
     settings["weights_sha256"] = _sha256(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
@@ -234,7 +236,7 @@ def _select_tasks(tasks: list, indices: Optional[list[int]]) -> list:
         return tasks
     bad = [i for i in indices if not 0 <= i < len(tasks)]
     if bad:
-        raise ValueError(f"--tasks {bad} outside 0..{len(tasks) - 1}")
+        raise ConfigError(f"--tasks {bad} outside 0..{len(tasks) - 1}")
     return [tasks[i] for i in indices]
 
 
@@ -242,14 +244,14 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
     previous = out / "eval_config.json"
     if not resume:
         if log.read():
-            raise FileExistsError(f"{log.path} already holds results: pass --resume to continue that run, "
+            raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
                                   f"or choose another --out")
         return
     if previous.exists():
         old = json.loads(previous.read_text())
         changed = {k: (old.get(k), settings[k]) for k in _RESUME_KEYS if old.get(k) != settings[k]}
         if changed:
-            raise ValueError(f"--resume: {out} was evaluated with other settings {changed} (old, new); "
+            raise ConfigError(f"--resume: {out} was evaluated with other settings {changed} (old, new); "
                              f"its results would mix with these: choose another --out")
 
 
@@ -266,12 +268,12 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 class _Progress:
-    """tqdm bar: episodes done and the running success rate of this run."""
+    """Progress bar (or lines): episodes done and the running success rate of this run."""
 
     def __init__(self, total: int, rank: int, world_size: int):
-        from tqdm import tqdm
+        from common.progress import progress
 
-        self._bar = tqdm(total=total, unit="episode", desc=f"eval rank {rank}" if world_size > 1 else "eval",
+        self._bar = progress(total=total, unit="episode", desc=f"eval rank {rank}" if world_size > 1 else "eval",
                          position=rank, dynamic_ncols=True)
         self._done = self._successes = self._errors = 0
 

@@ -14,11 +14,29 @@ from typing import Any, Callable, Optional, Union
 
 from safetensors.torch import load_file, save_file
 
+from common.errors import UserError
+
 from .config import WorldDiTConfig
 from .policy import WorldDiTPolicy
 
 FORMAT, VERSION = "worlddit-policy", 1
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
+# A run folder keeps its checkpoints in RUN/checkpoints/step_N; `last` links to the newest.
+CHECKPOINTS, LAST = "checkpoints", "last"
+
+
+class CheckpointFormatError(UserError, ValueError):
+    """A folder that is not a policy checkpoint of this code's format."""
+
+
+def resolve_checkpoint(path: Union[str, Path]) -> Path:
+    """A checkpoint folder as given, or a run folder's (or its checkpoints/ folder's) newest checkpoint."""
+    path = Path(path)
+    for candidate in (path, path / LAST, path / CHECKPOINTS / LAST):
+        if (candidate / CONFIG).is_file():
+            return candidate
+    raise CheckpointFormatError(f"{path}: neither a policy checkpoint ({CONFIG} missing) nor a run folder with "
+                                f"{CHECKPOINTS}/{LAST}; pass RUN/{CHECKPOINTS}/{LAST} or RUN/{CHECKPOINTS}/step_N")
 
 
 def _atomic_write(path: Path, write: Callable[[str], None]) -> None:
@@ -53,7 +71,7 @@ def load_policy(directory: Union[str, Path], device: str = "cpu") -> tuple[World
     directory = Path(directory)
     meta = json.loads((directory / CONFIG).read_text())
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise ValueError(f"{directory / CONFIG}: format {meta.get('format')!r} version {meta.get('version')!r}; "
+        raise CheckpointFormatError(f"{directory / CONFIG}: format {meta.get('format')!r} version {meta.get('version')!r}; "
                          f"this code reads {FORMAT!r} version {VERSION}")
     policy = WorldDiTPolicy(WorldDiTConfig.from_dict(meta["model"]), meta["stats"])
     policy.load_state_dict(load_file(str(directory / WEIGHTS), device="cpu"))

@@ -15,6 +15,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from common.devices import resolve_device
+from common.errors import ConfigError, UserError
 from pipeline import tiny_encoders  # noqa: F401  (registers the tiny test/demo ViT with timm)
 from pipeline.preprocess import IMAGE_SIZE, PATCH_SIZE
 
@@ -23,37 +25,23 @@ TEXT_ENCODER_DEFAULT = "openai/clip-vit-base-patch32"
 RANDOM_SEED = 0
 
 
-class EncoderWeightsNotFound(RuntimeError):
+class EncoderWeightsNotFound(UserError, RuntimeError):
     """Pretrained weights were asked for but cannot be found."""
 
 
-class EncoderMismatchError(RuntimeError):
+class EncoderMismatchError(UserError, RuntimeError):
     """Loaded weights differ from the ones a cache or checkpoint was made with."""
 
 
-def resolve_device(device: str) -> torch.device:
-    """auto -> cuda if available, else cpu; a bare cuda is this process's GPU, LOCAL_RANK under torchrun (so
-    the ranks of a cache build or an evaluation do not all land on GPU 0)."""
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"--device {device} asked for, but CUDA is not available")
-    resolved = torch.device(device)
-    if resolved.type == "cuda" and resolved.index is None:
-        resolved = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    return resolved
-
-
 def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
-    """'auto' = bf16 autocast where the hardware runs it fast (CUDA with bf16, CPUs with AMX), else fp32."""
+    """'auto' = bfloat16 on CUDA, float32 on a CPU: decided by the device type alone, so the same command
+    builds the same cache on every machine of that type (a CPU's bf16 support varies from machine to machine)."""
     if dtype == "auto":
-        if device.type == "cuda":
-            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
-        return torch.bfloat16 if torch.cpu._is_amx_tile_supported() else torch.float32
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
     try:
         return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
     except KeyError:
-        raise ValueError(f"unknown dtype {dtype!r} (auto, float32, bfloat16, float16)") from None
+        raise ConfigError(f"unknown dtype {dtype!r} (auto, float32, bfloat16, float16)") from None
 
 
 def weights_checksum(module: nn.Module) -> str:
@@ -110,7 +98,7 @@ def load_image_encoder(name: str = IMAGE_ENCODER_DEFAULT, weights: Path | None =
     device = resolve_device(device) if isinstance(device, str) else device
     dtype = resolve_dtype(dtype, device) if isinstance(dtype, str) else dtype
     if random and weights is not None:
-        raise ValueError("--random-weights and --image-weights exclude each other")
+        raise ConfigError("--random-weights and --image-weights exclude each other")
     if random:
         with _seeded(RANDOM_SEED):
             model = timm.create_model(name, pretrained=False, num_classes=0)
@@ -147,9 +135,9 @@ def _check_vit(model: nn.Module, name: str) -> None:
     patch = getattr(getattr(model, "patch_embed", None), "patch_size", None)
     size = getattr(getattr(model, "patch_embed", None), "img_size", None)
     if tuple(patch or ()) != (PATCH_SIZE, PATCH_SIZE) or tuple(size or ()) != (IMAGE_SIZE, IMAGE_SIZE):
-        raise ValueError(f"{name!r}: need a ViT with patch {PATCH_SIZE} at {IMAGE_SIZE}, got patch {patch} size {size}")
+        raise ConfigError(f"{name!r}: need a ViT with patch {PATCH_SIZE} at {IMAGE_SIZE}, got patch {patch} size {size}")
     if getattr(model, "num_prefix_tokens", None) != 1:
-        raise ValueError(f"{name!r}: need exactly one prefix (CLS) token, got {model.num_prefix_tokens}")
+        raise ConfigError(f"{name!r}: need exactly one prefix (CLS) token, got {model.num_prefix_tokens}")
 
 
 def load_text_encoder(name: str = TEXT_ENCODER_DEFAULT, random: bool = False,

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
+from common.progress import progress
 
-from pipeline.encoders import resolve_device
+from common.devices import resolve_device
 from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, read_frames_file
 from pipeline.preprocess import TARGET_PATCH_DIM, normalize_patches, patchify, preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
@@ -95,11 +95,11 @@ def load_frames(sources: list[Path], stride: int) -> torch.Tensor:
         demo_files, frame_files = sorted(source.glob("*_demo.hdf5")), sorted(source.glob(f"*{FRAMES_SUFFIX}"))
         if not demo_files and not frame_files:
             raise FileNotFoundError(f"{source}: no *_demo.hdf5 or *{FRAMES_SUFFIX} files to pretrain on")
-        for path in tqdm(frame_files, desc=f"loading frames of {source}", unit="file", disable=not frame_files):
+        for path in progress(frame_files, desc=f"loading frames of {source}", unit="file", disable=not frame_files):
             frames, convention = read_frames_file(path)
             out += [preprocess_frames(frames[key][i:i + 256], convention).to(torch.float16)  # bounded float32
                     for key in FRAME_KEYS for i in range(0, len(frames[key]), 256)]
-        for f in tqdm([LiberoFile(p) for p in demo_files], desc=f"loading demos of {source}", unit="file",
+        for f in progress([LiberoFile(p) for p in demo_files], desc=f"loading demos of {source}", unit="file",
                       disable=not demo_files):
             for key in f.demo_keys:
                 demo = f.load(key, keys=FRAME_KEYS)
@@ -131,7 +131,7 @@ def pretrain_encoder(cfg: MAEConfig) -> Path:
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (
         1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
     gen = torch.Generator().manual_seed(cfg.seed)
-    bar = tqdm(range(cfg.steps), desc=f"MAE pretraining {cfg.encoder} on {len(images)} frames", unit="step")
+    bar = progress(range(cfg.steps), desc=f"MAE pretraining {cfg.encoder} on {len(images)} frames", unit="step")
     start, losses = time.perf_counter(), []
     for step in bar:
         idx = torch.randint(len(images), (cfg.batch_size,), generator=gen)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ConfigError
 from simulator.protocol import INIT_STATES_PER_TASK, SUITES
 
 
@@ -24,7 +25,7 @@ class TaskInfo:
 
 def _check_suite(suite: str) -> None:
     if suite not in SUITES:
-        raise ValueError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
+        raise ConfigError(f"unknown suite {suite!r}; expected one of {', '.join(SUITES)}")
 
 
 @lru_cache(maxsize=None)
@@ -52,7 +53,7 @@ def list_tasks(suite: str) -> list[TaskInfo]:
 def task_info(suite: str, task_index: int) -> TaskInfo:
     tasks = list_tasks(suite)
     if not 0 <= task_index < len(tasks):
-        raise IndexError(f"{suite} has tasks 0..{len(tasks) - 1}, not {task_index}")
+        raise ConfigError(f"{suite} has tasks 0..{len(tasks) - 1}, not {task_index}")
     return tasks[task_index]
 
 
@@ -61,6 +62,6 @@ def init_states(suite: str, task_index: int) -> np.ndarray:
     task_info(suite, task_index)  # validates the index
     states = np.asarray(_benchmark(suite).get_task_init_states(task_index), dtype=np.float64)
     if states.ndim != 2 or len(states) < INIT_STATES_PER_TASK:
-        raise ValueError(f"{suite} task {task_index}: expected ({INIT_STATES_PER_TASK}, D) init states, "
+        raise ConfigError(f"{suite} task {task_index}: expected ({INIT_STATES_PER_TASK}, D) init states, "
                          f"got {states.shape}")
     return states[:INIT_STATES_PER_TASK]

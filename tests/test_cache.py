@@ -307,7 +307,7 @@ def test_torchrun_ranks_write_disjoint_shards_identically(raw_suite, tiny_encode
 
 
 def test_each_torchrun_rank_encodes_on_its_own_gpu(monkeypatch):
-    from pipeline.encoders import resolve_device
+    from common.devices import resolve_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # torch.device needs no GPU to be named
     monkeypatch.setenv("LOCAL_RANK", "3")

@@ -18,14 +18,15 @@ from typing import Optional
 import torch
 
 from cache_schemas import SCHEMA_VERSION
-from model.io import load_policy, save_policy
+from common.errors import UserError
+from model.io import CHECKPOINTS, LAST, load_policy, save_policy
 from training.data import encoder_key
 
-CHECKPOINTS, STATE, EMA = "checkpoints", "train_state.pt", "ema"
-PREFIX, LAST = "step_", "last"  # checkpoints/last: a symlink to the newest, for `worlddit eval RUN/checkpoints/last`
+STATE, EMA = "train_state.pt", "ema"
+PREFIX = "step_"  # checkpoints/step_NNNNNNNN; checkpoints/last is a symlink to the newest
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A checkpoint that does not fit the caches or run it is used with."""
 
 

@@ -19,6 +19,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from common.errors import ConfigError
 from model.policy import STATES
 from model.worlddit import CAMERAS
 from training.checkpoint import load_checked
@@ -32,7 +33,7 @@ def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], se
                       batch_size: int = 64) -> dict[str, float]:
     """{group: sensitivity} of `policy` (anything with predict_action_chunk(obs, generator=...)) on `windows`."""
     if len(windows) < 2:
-        raise ValueError("input_sensitivity needs at least 2 windows")
+        raise ConfigError("input_sensitivity needs at least 2 windows")
     pair = np.roll(np.arange(len(windows)), len(windows) // 2)
     moved = {g: 0.0 for g in GROUPS}
     label_gap = 0.0
@@ -51,7 +52,7 @@ def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], se
             moved[group] += (predict(swapped) - base).abs().sum().item()
         label_gap += (partner["actions"][..., :3] - batch["actions"][..., :3]).abs().sum().item()
     if label_gap == 0:
-        raise ValueError("the paired windows have identical action labels: nothing to compare against")
+        raise ConfigError("the paired windows have identical action labels: nothing to compare against")
     return {g: m / label_gap for g, m in moved.items()}
 
 
@@ -64,6 +65,6 @@ def probe_checkpoint(checkpoint, caches: Sequence, split: str = "val", windows: 
     index = WindowIndex(opened, Geometry(policy.config.context_steps, policy.config.horizon))
     ids = index.windows(split)
     if len(ids) < 2:
-        raise ValueError(f"the {split} split of {[str(c) for c in caches]} has {len(ids)} windows; need 2")
+        raise ConfigError(f"the {split} split of {[str(c) for c in caches]} has {len(ids)} windows; need 2")
     picked = ids[np.unique(np.linspace(0, len(ids) - 1, min(windows, len(ids))).astype(int))]
     return input_sensitivity(policy, WindowBatches(index), picked.tolist(), seed)
