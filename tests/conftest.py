@@ -27,7 +27,7 @@ def raw_suite(tmp_path_factory) -> Path:
 
 
 def cache_args(raw: Path, out: Path, enc: dict, *extra: str) -> list[str]:
-    return ["cache", str(raw), "--suite", "libero_test", "--out", str(out), "--image-encoder",
+    return ["cache", str(raw), "--suite", "custom", "--out", str(out), "--image-encoder",
             "vit_micro_patch16_224", "--image-weights", str(enc["image"]), "--text-encoder", str(enc["text"]),
             "--device", "cpu", "--dtype", "float32", "--batch-size", "16", "--episodes-per-shard", "3",
             "--val-fraction", "0.2", *extra]

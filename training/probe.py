@@ -64,6 +64,9 @@ def probe_checkpoint(checkpoint, caches: Sequence, split: str = "val", windows: 
     policy.eval()
     index = WindowIndex(opened, Geometry(policy.config.context_steps, policy.config.horizon))
     ids = index.windows(split)
+    if len(ids) < 2 and split == "val":
+        print(f"[probe] the val split has {len(ids)} windows: probing the train split instead", flush=True)
+        split, ids = "train", index.windows("train")
     if len(ids) < 2:
         raise ConfigError(f"the {split} split of {[str(c) for c in caches]} has {len(ids)} windows; need 2")
     picked = ids[np.unique(np.linspace(0, len(ids) - 1, min(windows, len(ids))).astype(int))]
