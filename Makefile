@@ -10,7 +10,7 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test cache inspect train pretrain finetune eval params demo demo-ci bench
+.PHONY: install test cache inspect train pretrain finetune eval params demo bench
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -74,7 +74,10 @@ endif
 DEMO_STEPS      ?=
 DEMO_BATCH      ?=
 DEMO_SEED       ?= 0
-DEMO_EVAL_ENVS  ?= 2
+# Recording workers and evaluation environments: one per core of this machine (training uses the GPU if any).
+DEMO_CORES      := $(shell nproc 2>/dev/null || echo 2)
+DEMO_WORKERS    ?= $(DEMO_CORES)
+DEMO_EVAL_ENVS  ?= $(DEMO_CORES)
 DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
 # Held-out evaluation: the last DEMO_HELDOUT of a task's 50 init states, none of them demonstrated.
@@ -87,14 +90,19 @@ DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_S
 demo:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
+	@gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
+	 echo "== make demo: $(DEMO_WORKERS) recording workers, $(DEMO_EVAL_ENVS) evaluation environments, training" \
+	      "on $$([ $$gpu = 1 ] && echo the GPU || echo the CPU); roughly" \
+	      "$$(( 60 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 20 / $(DEMO_CORES) )) minutes" \
+	      "(about 90 on 2 CPU cores: rendering scales with the cores, training with the GPU)"
 	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations: $(DEMO_SETS) (noise $(DEMO_NOISE); init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(if $(filter 1,$(DEMO_CLEAN)),$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
-	    --episodes $(DEMO_EPISODES) --workers 2 --out $(DEMO)/raw_clean)
+	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --out $(DEMO)/raw_clean)
 	for seed in $(DEMO_NOISE_SEEDS); do $(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
-	    --episodes $(DEMO_EPISODES) --workers 2 --noise $(DEMO_NOISE) --seed $$seed --out $(DEMO)/raw_noise$$seed \
+	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --noise $(DEMO_NOISE) --seed $$seed --out $(DEMO)/raw_noise$$seed \
 	    || exit 1; done
 	$(if $(filter 1,$(DEMO_CLEAN)),,$(WORLDDIT) demo-frames --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
-	    --episodes $(DEMO_EPISODES) --workers 2 --stride $(DEMO_FRAME_STRIDE) --out $(DEMO)/frames)
+	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --stride $(DEMO_FRAME_STRIDE) --out $(DEMO)/frames)
 	@echo "== 2/6 TINY encoders (not the paper's): a 64-wide ViT pretrained as an MAE on clean frames, a random CLIP text tower"
 	$(WORLDDIT) tiny-encoders $(DEMO)/encoders
 	$(WORLDDIT) pretrain-encoder $(DEMO_MAE_FRAMES) --out $(DEMO)/encoders/mae.safetensors --steps $(DEMO_MAE_STEPS) \

@@ -174,6 +174,14 @@ def load_encoders(identity: dict, device: str | torch.device = "cpu", dtype: str
     `image_weights` / `text_encoder` stand in for the recorded weights file / text encoder when those have moved
     (another machine); the recorded checksums still decide."""
     img, txt = identity["image"], identity["text"]
+    if image_weights is None and img.get("file") and not Path(img["file"]).is_file():
+        raise EncoderWeightsNotFound(f"the image-encoder weights were recorded at {img['file']}, which does not "
+                                     f"exist here; pass --image-weights FILE with the same weights (its checksum "
+                                     f"is checked)")
+    if text_encoder is None and txt["source"] == "dir" and not Path(txt["name"]).is_dir():
+        raise EncoderWeightsNotFound(f"the text encoder was recorded at {txt['name']}, which does not exist here; "
+                                     f"pass --text-encoder DIR with the same save_pretrained directory (its "
+                                     f"checksum is checked)")
     image = load_image_encoder(img["name"], weights=image_weights or img.get("file"),
                                random=img["source"] == "random", device=device, dtype=dtype)
     text = load_text_encoder(text_encoder or txt["name"], random=txt["source"] == "random", device=image.device)

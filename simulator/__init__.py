@@ -3,9 +3,15 @@
 Protocol constants live in `simulator.protocol`; everything else a caller needs is re-exported here.
 """
 
+import logging
+import multiprocessing
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before MuJoCo is first imported
+if multiprocessing.parent_process() is not None:
+    # robosuite warns at import that it has no private macro file (harmless: the defaults are the protocol's);
+    # the main process has said so once, its simulator workers need not repeat it.
+    logging.getLogger("robosuite_logs").addFilter(lambda record: "macro" not in record.getMessage())
 
 from simulator.libero_env import LiberoEnv  # noqa: E402
 from simulator.observation import frames_from_obs, quat_to_axis_angle, state_from_obs  # noqa: E402

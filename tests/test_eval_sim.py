@@ -4,6 +4,7 @@ through `worlddit eval`, writing every output; then the resume path and the cras
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import os
 import shutil
 
@@ -187,8 +188,10 @@ def test_encoders_moved_since_training_are_given_to_eval_and_checked(checkpoint,
     meta["encoders"]["image"]["file"] = str(tmp_path / "gone" / "vit.safetensors")
     meta["encoders"]["text"]["name"] = str(tmp_path / "gone" / "text")
     (moved / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(EncoderWeightsNotFound):
+    with pytest.raises(EncoderWeightsNotFound, match=f"recorded at {tmp_path / 'gone'}.*--image-weights"):
         evaluate(_config(moved, tmp_path / "run"))
+    with pytest.raises(EncoderWeightsNotFound, match="--text-encoder DIR"):
+        evaluate(_config(moved, tmp_path / "run", image_weights=Path(image_file)))
     weights = shutil.copy(image_file, tmp_path / "vit.safetensors")
     text_dir = shutil.copytree(text_dir, tmp_path / "text")
     summary = evaluate(_config(moved, tmp_path / "run2", max_steps=1, episodes_per_task=1,
