@@ -19,6 +19,7 @@ from typing import Callable, Optional
 import torch
 
 from common.errors import ConfigError, UserError
+from common.records import describe_differences
 from evaluation.agent import Agent
 from evaluation.recording import open_recorders
 from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
@@ -245,14 +246,14 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
     if not resume:
         if log.read():
             raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
-                                  f"or choose another --out")
+                              f"or choose another --out")
         return
     if previous.exists():
         old = json.loads(previous.read_text())
-        changed = {k: (old.get(k), settings[k]) for k in _RESUME_KEYS if old.get(k) != settings[k]}
+        changed = describe_differences({k: old.get(k) for k in _RESUME_KEYS}, {k: settings[k] for k in _RESUME_KEYS})
         if changed:
-            raise ConfigError(f"--resume: {out} was evaluated with other settings {changed} (old, new); "
-                             f"its results would mix with these: choose another --out")
+            raise ConfigError(f"--resume: {out} was evaluated with other settings ({changed}); its results would "
+                              f"mix with these: choose another --out")
 
 
 def _barrier(world_size: int) -> None:

@@ -32,7 +32,7 @@ LENGTHS = [[16, 18, 14, 20], [15, 17, 19]]
 
 
 def build(raw: Path, out: Path, enc: dict) -> Path:
-    build_cache(CacheConfig(raw_dir=raw, suite="libero_test", out=out, image_encoder="vit_micro_patch16_224",
+    build_cache(CacheConfig(raw_dir=raw, suite="custom", out=out, image_encoder="vit_micro_patch16_224",
                             image_weights=enc["image"], text_encoder=str(enc["text"]), device="cpu",
                             dtype="float32", batch_size=32, episodes_per_shard=3, val_fraction=0.2))
     return out
@@ -114,8 +114,9 @@ def test_fewer_rgb_tokens_train_on_an_evenly_spaced_subgrid(cache_dir, tmp_path)
     assert trainer.policy.config.rgb_patches_per_camera == 16
     batches = micro_batches(trainer.order, 0, 0)
     batch = next(batches)
-    cut = trainer._to_device(batch)["rgb_target"]
-    torch.testing.assert_close(cut, batch["rgb_target"][:, keep + [64 + k for k in keep]], rtol=0, atol=0)
+    cut = trainer._to_device(batch)["rgb_target"]  # cut, then normalized on the device
+    whole = trainer.index.decode(batch)["rgb_target"]
+    torch.testing.assert_close(cut, whole[:, keep + [64 + k for k in keep]], rtol=0, atol=0)
     assert torch.isfinite(trainer.train_step(batches)).all()
     checkpoint = trainer._save()
     assert Trainer(tiny(cache_dir, tmp_path / "fine", init=checkpoint)).policy.config.rgb_patches_per_camera == 16
@@ -278,7 +279,7 @@ def test_resume_is_exact(cache_dir, tmp_path, shuffle):
     assert sa["scheduler"] == sb["scheduler"]
     assert all(torch.equal(sa["optimizer"]["state"][i]["exp_avg_sq"], sb["optimizer"]["state"][i]["exp_avg_sq"])
                for i in sa["optimizer"]["state"])
-    with pytest.raises(CheckpointError, match="other settings"):
+    with pytest.raises(CheckpointError, match=r"other settings \(lr: recorded 0.001, now 0.01\)"):
         train(tiny(cache_dir, part, resume=True, **{**cfg, "lr": 1e-2}))
     with pytest.raises(CheckpointError, match="--resume"):
         train(tiny(cache_dir, part, **cfg))

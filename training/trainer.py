@@ -18,9 +18,11 @@ from typing import Optional
 import torch
 import torch.distributed as dist
 from torch import nn
-from tqdm import tqdm
 
 from cache_schemas import SCHEMA_VERSION, v1
+from common.devices import resolve_device
+from common.interrupt import DeferredInterrupt
+from common.progress import progress
 from model.config import PRESETS, WorldDiTConfig
 from model.policy import WorldDiTPolicy
 from training.checkpoint import (CheckpointError, latest_checkpoint, load_checked, load_train_state,
@@ -28,6 +30,7 @@ from training.checkpoint import (CheckpointError, latest_checkpoint, load_checke
 from training.config import RESUME_FIELDS, TrainConfig
 from training.data import Geometry, WindowIndex, encoder_key, open_caches, pooled_stats, task_instructions
 from training.loader import eval_batches, micro_batches
+from training.metrics_log import MetricsLog
 from training.optim import build_ema, build_optimizer, build_scheduler
 from training.order import DataOrder, noise_seed
 
@@ -51,15 +54,6 @@ class Dist:
         return self.rank == 0
 
 
-def resolve_device(name: str, local_rank: int) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(name)
-    if device.type == "cuda" and device.index is None:
-        device = torch.device("cuda", local_rank)
-    return device
-
-
 class Objective(nn.Module):
     """DDP synchronizes gradients of what runs through forward(): route the policy's loss through it."""
 
@@ -73,8 +67,9 @@ class Objective(nn.Module):
 
 class Trainer:
     def __init__(self, cfg: TrainConfig):
-        self.cfg, self.dist = cfg, Dist.from_env()
-        self.device = resolve_device(cfg.device, self.dist.local_rank)
+        self.dist = Dist.from_env()
+        self.cfg = cfg = cfg.for_world(self.dist.world)  # the accumulation that makes the global batch
+        self.device = resolve_device(cfg.device)
         if self.dist.world > 1 and not dist.is_initialized():
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         if self.device.type == "cuda":
@@ -91,8 +86,10 @@ class Trainer:
         self.steps_per_epoch = self.order.steps_per_epoch
         self.total_steps = cfg.max_steps or math.ceil(cfg.epochs * self.steps_per_epoch)
         warmup = cfg.warmup_steps if cfg.warmup_steps is not None else round(cfg.warmup_epochs * self.steps_per_epoch)
+        self.warmup_steps = warmup
 
         resume_from = latest_checkpoint(cfg.out) if cfg.resume else None
+        self.source = resume_from or cfg.init
         if not cfg.resume and latest_checkpoint(cfg.out) is not None:
             raise CheckpointError(f"{cfg.out} already holds checkpoints: pass --resume to continue that run, "
                                   f"or choose another --out")
@@ -103,6 +100,7 @@ class Trainer:
         self.scheduler = build_scheduler(self.optimizer, cfg, warmup, self.total_steps)
         self.rgb_keep = self._rgb_keep()
         self.step = 0
+        self.grad_shares: dict[str, float] = {}  # of the last step, when it was a log step (rank 0)
         if resume_from is not None:
             self._restore(resume_from)
         if cfg.compile:
@@ -114,11 +112,13 @@ class Trainer:
 
     # ---- setup ------------------------------------------------------------------------------------------
     def _build_policy(self, source: Optional[Path]) -> WorldDiTPolicy:
-        """A fresh policy, or one whose network weights come from `source` (--init or --resume). The
-        normalization statistics always come from the caches being trained on."""
+        """A fresh policy, or one whose network weights come from `source` (--init or --resume).
+        The normalization statistics are the caches' (cfg.stats "caches": standardized to the data trained on,
+        so the flow's targets match its N(0, I) prior) or, with "init", those `source` was trained with (the
+        network's step-0 inputs and outputs unchanged); docs/REPRODUCING.md."""
         cfg, stats = self.cfg, pooled_stats(self.caches)
         loss = dict(context_steps=cfg.context_steps, horizon=cfg.horizon, w_action=cfg.w_action, w_rgb=cfg.w_rgb,
-                    state_noise=cfg.state_noise)
+                    loss_reduction=cfg.loss_reduction, state_noise=cfg.state_noise)
         if source is None:
             if cfg.model not in PRESETS:
                 raise ValueError(f"unknown network preset {cfg.model!r}; choose from {sorted(PRESETS)}")
@@ -134,7 +134,7 @@ class Trainer:
         if cfg.rgb_patches not in (None, net.rgb_patches_per_camera):
             raise CheckpointError(f"{source} predicts {net.rgb_patches_per_camera} RGB patches per camera; this "
                                   f"run asks for {cfg.rgb_patches}")
-        policy = WorldDiTPolicy(replace(net, **loss), stats)
+        policy = WorldDiTPolicy(replace(net, **loss), loaded.stats if cfg.stats == "init" else stats)
         policy.net.load_state_dict(loaded.net.state_dict())
         return policy
 
@@ -151,10 +151,13 @@ class Trainer:
     def _restore(self, checkpoint: Path) -> None:
         state = load_train_state(checkpoint)
         saved = TrainConfig.from_dict(state["config"])
-        changed = [f for f in RESUME_FIELDS if getattr(saved, f) != getattr(self.cfg, f)]
-        if changed or state["world"] != self.dist.world:
+        changed = [f"{f}: recorded {getattr(saved, f)!r}, now {getattr(self.cfg, f)!r}" for f in RESUME_FIELDS
+                   if getattr(saved, f) != getattr(self.cfg, f)]
+        if state["world"] != self.dist.world:
+            changed.append(f"world size: recorded {state['world']}, now {self.dist.world}")
+        if changed:
             raise CheckpointError(f"--resume from {checkpoint}: the run was made with other settings "
-                                  f"({', '.join(changed) or 'world size'} differ); resuming would not be exact")
+                                  f"({'; '.join(changed)}); resuming would not be exact")
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         if self.ema is not None:
@@ -165,6 +168,31 @@ class Trainer:
         if self.device.type == "cuda" and "cuda" in state["rng"]:
             torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
         self.step = state["step"]
+
+    def plan(self) -> str:
+        """What run() would do, in lines: network, data, batch, schedule, checkpoints (`train --dry-run`)."""
+        cfg, net, index = self.cfg, self.policy.config, self.index
+        params = sum(p.numel() for p in self.policy.parameters())
+        train, val = len(self.order.windows), len(index.windows("val"))
+        source = (f"resumed from {self.source} at step {self.step}" if cfg.resume and self.source else
+                  f"weights from {self.source}, statistics of the {cfg.stats}" if self.source else
+                  f"fresh (seed {cfg.seed})")
+        return "\n".join([
+            f"[train] network  {cfg.model}: {params / 1e6:.3f}M trainable parameters (hidden {net.hidden}, "
+            f"depth {net.depth}, C={net.context_steps}, H={net.horizon}, {net.rgb_tokens} RGB tokens), {source}",
+            f"[train] data     {', '.join(str(c.root) for c in self.caches)}: {train} train windows over "
+            f"{len(self.order.episodes)} episodes, {val} val windows; shuffle {cfg.shuffle}, {cfg.workers} loader "
+            f"threads",
+            f"[train] batch    global batch {cfg.batch_size * cfg.grad_accum * self.dist.world} = {cfg.batch_size} "
+            f"micro x {cfg.grad_accum} accumulation x {self.dist.world} world",
+            f"[train] schedule {self.total_steps} steps ({self.steps_per_epoch} steps/epoch), lr {cfg.lr:g} with "
+            f"{self.warmup_steps} warmup steps, cosine to {cfg.lr * cfg.min_lr_ratio:g}; weight decay "
+            f"{cfg.weight_decay:g}, grad clip {cfg.max_grad_norm:g}, loss {net.w_action:g} x action + "
+            f"{net.w_rgb:g} x RGB ({net.loss_reduction} reduction); {self.device}{' bf16' if self.bf16 else ''}"
+            f"{', compiled' if cfg.compile else ''}",
+            f"[train] output   {cfg.out}: a checkpoint every {cfg.save_every} steps, the last {cfg.keep} kept"
+            f"{f', EMA {cfg.ema_decay:g}' if cfg.ema_decay else ''}; validation every {cfg.val_every} steps "
+            f"on {cfg.val_batches or 'all'} batches"])
 
     # ---- checkpoints --------------------------------------------------------------------------------------
     def _save(self) -> Path:
@@ -188,21 +216,44 @@ class Trainer:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
     def _to_device(self, batch: dict) -> dict:
-        """The batch on the device, its RGB targets cut to the network's patches."""
+        """The batch as read, on the device, its RGB targets cut to the network's patches, then decoded there
+        (normalized targets, float tokens): the bytes that cross are the stored ones."""
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         if self.rgb_keep is not None:
             batch["rgb_target"] = batch["rgb_target"][:, self.rgb_keep]
-        return batch
+        return self.index.decode(batch)
 
     def _generator(self, *key: int) -> torch.Generator:
         return torch.Generator(self.device).manual_seed(noise_seed(*key))
 
+    def gradient_shares(self, batch: dict, generator: torch.Generator) -> dict[str, float]:
+        """Each weighted loss term's share of the gradient on one micro-batch: <g_term, g> / |g|^2 (the shares
+        sum to 1; a negative one pulls against the other term). Extra backward passes on this rank only, and
+        outside DDP, so training's gradients and noise are untouched."""
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        with self._autocast():
+            losses = self.policy.compute_loss(batch, generator)
+        net = self.policy.config
+        terms = {"action": net.w_action * losses["loss_action"], "rgb": net.w_rgb * losses["loss_rgb"]}
+        grads = {name: torch.autograd.grad(term, params, retain_graph=True, allow_unused=True,
+                                           materialize_grads=True) if term.requires_grad else None
+                 for name, term in terms.items()}
+        flat = {name: torch.cat([x.float().flatten() for x in g]) for name, g in grads.items() if g is not None}
+        total = sum(flat.values())
+        norm = total.square().sum().clamp_min(1e-30)
+        return {f"grad_share_{name}": (flat[name] @ total / norm).item() if name in flat else 0.0 for name in terms}
+
     def train_step(self, batches) -> torch.Tensor:
-        """One optimizer step over grad_accum micro-batches; returns [loss, loss_action, loss_rgb, grad_norm]."""
+        """One optimizer step over grad_accum micro-batches; returns [loss, loss_action, loss_rgb, grad_norm].
+        On a log step rank 0 also measures the terms' gradient shares on its first micro-batch."""
         cfg, sums = self.cfg, torch.zeros(3, device=self.device)
         self.policy.train()
+        self.grad_shares = {}
         for k in range(cfg.grad_accum):
             batch = self._to_device(next(batches))
+            if k == 0 and self.dist.main and (self.step + 1) % cfg.log_every == 0:
+                self.grad_shares = self.gradient_shares(batch, self._generator(cfg.seed, self.step,
+                                                                                self.order.micro_batch_id(k)))
             last = k == cfg.grad_accum - 1
             sync = self.objective.no_sync() if self.dist.world > 1 and not last else contextlib.nullcontext()
             with sync:
@@ -235,59 +286,78 @@ class Trainer:
         return {f"val_{k}": v for k, v in zip(LOSSES, (sums / n).tolist())} if n else None
 
     # ---- the loop ---------------------------------------------------------------------------------------
+    def _stop_requested(self, interrupt: DeferredInterrupt) -> bool:
+        """Whether any rank was interrupted: all ranks stop after the same step, or DDP would wait forever."""
+        if self.dist.world == 1:
+            return interrupt.requested
+        flag = torch.tensor([float(interrupt.requested)], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+    def _stop(self, last: Optional[Path]) -> None:
+        """After an interrupt: a checkpoint of this very step (unless just saved), then KeyboardInterrupt,
+        which the CLI turns into the command that resumes."""
+        if self.dist.main:
+            saved = last if last is not None and last.name.endswith(f"{self.step:08d}") else self._save()
+            print(f"[train] interrupted at step {self.step}/{self.total_steps}: saved {saved}; --resume continues "
+                  f"exactly from it", flush=True)
+        if self.dist.world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+        raise KeyboardInterrupt
+
     def run(self) -> Path:
         cfg, main = self.cfg, self.dist.main
         global_batch = cfg.batch_size * cfg.grad_accum * self.dist.world
         if main:
             cfg.out.mkdir(parents=True, exist_ok=True)
             (cfg.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer, metrics = SummaryWriter(cfg.out / "tensorboard"), open(cfg.out / "metrics.jsonl", "a")
-            params = sum(p.numel() for p in self.policy.parameters())
-            print(f"[train] {params / 1e6:.3f}M trainable parameters, {len(self.order.windows)} train windows, "
-                  f"{self.steps_per_epoch} steps/epoch x global batch {global_batch}, {self.total_steps} steps, "
-                  f"{self.device}{' bf16' if self.bf16 else ''}, world {self.dist.world}"
-                  + (f", resumed at step {self.step}" if self.step else ""), flush=True)
-        bar = tqdm(total=self.total_steps, initial=self.step, unit="step", disable=not main, dynamic_ncols=True)
+            log = MetricsLog(cfg.out, resume_step=self.step)
+            print(self.plan(), flush=True)
+            if not len(self.index.windows("val")):
+                print("[train] the caches' val split has no windows: no validation loss will be logged (build the "
+                      "cache with a larger --val-fraction to have one)", flush=True)
+        bar = progress(total=self.total_steps, initial=self.step, desc="train", unit="step", disable=not main,
+                       dynamic_ncols=True)
         pin = self.device.type == "cuda"
         batches, since, t0, last = None, [], time.perf_counter(), None
-        while self.step < self.total_steps:
-            epoch, position = divmod(self.step, self.steps_per_epoch)
-            if batches is None or position == 0:
-                batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin)
-            since.append(self.train_step(batches))
-            bar.update(1)
-            done = self.step == self.total_steps
-            val = self.step % cfg.val_every == 0 or done
-            if self.step % cfg.log_every == 0 or val:
-                mean = torch.stack(since).mean(0)
-                if self.dist.world > 1:
-                    dist.all_reduce(mean)
-                    mean /= self.dist.world
-                elapsed = time.perf_counter() - t0
-                row = {"step": self.step, "epoch": epoch, **dict(zip(LOSSES, mean[:3].tolist())),
-                       "grad_norm": mean[3].item(), "lr": self.scheduler.get_last_lr()[0],
-                       "samples_per_s": len(since) * global_batch / elapsed}
-                if main and val:
-                    row |= self.validate() or {}
-                if main:
-                    metrics.write(json.dumps(row) + "\n")
-                    metrics.flush()
-                    for k, v in row.items():
-                        if k not in ("step", "epoch"):
-                            writer.add_scalar(k if k.startswith("val_") else f"train/{k}", v, self.step)
-                    bar.set_postfix(loss=f"{row['loss']:.4f}", act=f"{row['loss_action']:.4f}",
-                                    rgb=f"{row['loss_rgb']:.4f}", lr=f"{row['lr']:.2e}",
-                                    sps=f"{row['samples_per_s']:.1f}")
-                since, t0 = [], time.perf_counter()
-            if main and (self.step % cfg.save_every == 0 or done):
-                last = self._save()
-                t0 = time.perf_counter()  # checkpoint time is not training throughput
+        stopped = False
+        with DeferredInterrupt() as interrupt:
+            while self.step < self.total_steps and not stopped:
+                epoch, position = divmod(self.step, self.steps_per_epoch)
+                if batches is None or position == 0:
+                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin)
+                since.append(self.train_step(batches))
+                bar.update(1)
+                done = self.step == self.total_steps
+                val = self.step % cfg.val_every == 0 or done
+                if self.step % cfg.log_every == 0 or val:
+                    mean = torch.stack(since).mean(0)
+                    if self.dist.world > 1:
+                        dist.all_reduce(mean)
+                        mean /= self.dist.world
+                    elapsed = time.perf_counter() - t0
+                    row = {"step": self.step, "epoch": epoch, **dict(zip(LOSSES, mean[:3].tolist())),
+                           "grad_norm": mean[3].item(), "lr": self.scheduler.get_last_lr()[0],
+                           "samples_per_s": len(since) * global_batch / elapsed, **self.grad_shares}
+                    if main and val:
+                        row |= self.validate() or {}
+                    if main:
+                        log.write(row)
+                        bar.set_postfix(loss=f"{row['loss']:.4f}", act=f"{row['loss_action']:.4f}",
+                                        rgb=f"{row['loss_rgb']:.4f}", lr=f"{row['lr']:.2e}",
+                                        sps=f"{row['samples_per_s']:.1f}")
+                    since, t0 = [], time.perf_counter()
+                if main and (self.step % cfg.save_every == 0 or done):
+                    last = self._save()
+                    t0 = time.perf_counter()  # checkpoint time is not training throughput
+                stopped = self._stop_requested(interrupt)
         bar.close()
         if main:
-            writer.close()
-            metrics.close()
+            log.close()
+        if stopped and self.step < self.total_steps:
+            self._stop(last)
+        if main:
             print(f"[train] done: {last or latest_checkpoint(cfg.out)}", flush=True)
         if self.dist.world > 1:
             dist.barrier()
