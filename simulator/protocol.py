@@ -29,12 +29,10 @@ CAMERA_SIZE = 128  # square frames, as in the released LIBERO data
 IMAGE_CONVENTION = "opengl"  # raw frames are upside down, as robosuite renders them and LIBERO stores them
 
 # Action: delta eef position (3), delta rotation (3), gripper (-1 open, +1 close); OSC_POSE controller.
-ACTION_DIM = 7
 CONTROLLER = "OSC_POSE"
 GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
 
-# Receding horizon control with temporal ensembling.
-PREDICTED_ACTIONS = 7  # chunk length the policy predicts (H)
+# Receding horizon control with temporal ensembling over the policy's chunks (of its own horizon H).
 EXECUTED_ACTIONS = 3  # actions executed before replanning
 ENSEMBLE_K = 0.01  # weights exp(-k * i), i = 0 the oldest prediction for that step
 FLOW_STEPS = 20  # Euler steps of the flow-matching sampler
