@@ -85,9 +85,9 @@ def test_each_usual_mistake_is_one_line(cache_dir, trained, raw_suite, tiny_enco
     ckpt = trained / "checkpoints" / "last"
     mistakes = [
         (cache_args(tmp_path / "nowhere", tmp_path / "c1", tiny_encoders), ["does not exist"]),
-        (cache_args(empty, tmp_path / "c2", tiny_encoders), ["no *_demo.hdf5"]),
-        ([*cache_args(raw_suite, tmp_path / "c3", tiny_encoders)[:3], "--suite", "libero_spacial",
-          *cache_args(raw_suite, tmp_path / "c3", tiny_encoders)[4:]], ["libero_spacial", "did you mean"]),
+        (cache_args(empty, tmp_path / "c2", tiny_encoders), ["*_demo.hdf5", "LeRobot"]),
+        ([*cache_args(raw_suite, tmp_path / "c3", tiny_encoders), "--suite", "libero_spacial"],
+         ["libero_spacial", "did you mean"]),
         ([*cache_args(raw_suite, tmp_path / "c4", tiny_encoders), "--val-fraction", "1.5"], ["[0, 1)"]),
         ([*cache_args(raw_suite, tmp_path / "c5", tiny_encoders), "--device", "gpu"], ["unknown device 'gpu'"]),
         (["train", "--cache", cache_dir, "--out", tmp_path / "r", "--preset", "small"], ["'small'", "tiny"]),
@@ -109,7 +109,8 @@ def test_debug_shows_the_traceback(tmp_path, tiny_encoders):
     empty = tmp_path / "empty"
     empty.mkdir()
     result = run("--debug", *cache_args(empty, tmp_path / "c", tiny_encoders))
-    assert result.exit_code != 0 and isinstance(result.exception, FileNotFoundError)
+    assert result.exit_code != 0 and result.exc_info[0] is not SystemExit  # the error itself, with its traceback
+    assert str(empty) in str(result.exception)
 
 
 # ---- honest splits, run folders ---------------------------------------------------------------------------
