@@ -109,12 +109,18 @@ def train(
     cache: List[Path] = typer.Option(..., help="Cache directory (repeatable: caches of the same encoders pool)."),
     out: Path = typer.Option(..., help="Run directory: checkpoints/, metrics.jsonl, tensorboard/."),
     preset: str = typer.Option("paper", help="Training preset: paper | paper-finetune | demo (CPU demo) | tiny (tests, smoke runs)."),
-    init: Optional[Path] = typer.Option(None, help="Checkpoint to fine-tune from (weights only)."),
+    init: Optional[Path] = typer.Option(None, help="Checkpoint to fine-tune from (its weights)."),
+    stats: Optional[str] = typer.Option(None, help="Normalization statistics with --init: caches (those of the "
+                                        "caches trained on; default) | init (the --init checkpoint's)."),
     resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
     epochs: Optional[float] = typer.Option(None, help="Epochs over the train split (default: the preset's)."),
     max_steps: Optional[int] = typer.Option(None, help="Optimizer steps; overrides --epochs."),
     batch_size: Optional[int] = typer.Option(None, help="Per-process micro-batch."),
-    grad_accum: Optional[int] = typer.Option(None, help="Micro-batches per optimizer step."),
+    global_batch: Optional[int] = typer.Option(
+        None, help="Windows per optimizer step over all processes (paper: 640, fine-tune 512); the accumulation "
+                   "follows from it, micro-batch and process count."),
+    grad_accum: Optional[int] = typer.Option(None, help="Micro-batches per optimizer step (default: derived "
+                                             "from the global batch)."),
     lr: Optional[float] = typer.Option(None, help="Peak learning rate (after warmup, before cosine)."),
     bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (default: on for CUDA)."),
     ema_decay: Optional[float] = typer.Option(None, help="Keep an EMA of the weights (saved as CKPT/ema)."),
@@ -134,16 +140,27 @@ def train(
     rgb_patches: Optional[int] = typer.Option(
         None, help="RGB patches per camera the world objective predicts: an evenly spaced sub-grid of the "
                    "cached 8x8 (16 = 4x4; default: all 64)."),
+    loss_reduction: Optional[str] = typer.Option(
+        None, help="mean (over elements; default) | sum (per sample: the paper's squared norms, which weighs RGB "
+                   "about 2000x more against actions)."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Build everything, open the caches, print the plan "
+                                 "(network, windows, global batch, schedule, checkpoints) and exit: writes nothing."),
 ) -> None:
     """Stage two: train the policy from caches alone (torchrun for several GPUs or nodes)."""
-    from training import TrainConfig, train as run_training
+    from training import TrainConfig, Trainer
 
-    run_training(TrainConfig.preset(
-        preset, caches=cache, out=out, init=init, resume=resume or None, epochs=epochs, max_steps=max_steps,
-        batch_size=batch_size, grad_accum=grad_accum, lr=lr, bf16=bf16, ema_decay=ema_decay,
-        compile=compile or None, shuffle=shuffle, workers=workers, val_every=val_every, save_every=save_every,
-        keep=keep, log_every=log_every, device=device, seed=seed, context_steps=context_steps, horizon=horizon,
-        state_noise=state_noise, rgb_patches=rgb_patches))
+    cfg = TrainConfig.preset(
+        preset, caches=cache, out=out, init=init, stats=stats, resume=resume or None, epochs=epochs,
+        max_steps=max_steps, batch_size=batch_size, global_batch=global_batch, grad_accum=grad_accum, lr=lr,
+        bf16=bf16, ema_decay=ema_decay, compile=compile or None, shuffle=shuffle, workers=workers,
+        val_every=val_every, save_every=save_every, keep=keep, log_every=log_every, device=device, seed=seed,
+        context_steps=context_steps, horizon=horizon, state_noise=state_noise, rgb_patches=rgb_patches,
+        loss_reduction=loss_reduction)
+    trainer = Trainer(cfg)
+    if dry_run:
+        typer.echo(trainer.plan())
+    else:
+        trainer.run()
 
 
 @app.command("probe-inputs")

@@ -5,6 +5,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+# How a flow-matching term reduces its squared errors: "mean" over all elements (each term's scale independent
+# of its size), or "sum" per sample then mean over the batch (the paper's squared norms ||v - u||^2).
+LOSS_REDUCTIONS = ("mean", "sum")
+
 
 @dataclass
 class WorldDiTConfig:
@@ -34,6 +38,7 @@ class WorldDiTConfig:
     num_flow_steps: int = 20
     w_action: float = 0.1
     w_rgb: float = 0.001
+    loss_reduction: str = "mean"      # LOSS_REDUCTIONS; "sum" scales L_action by H x 7 and L_rgb by 128 x 768
     # training only: std of Gaussian noise added to the standardized state inputs. With few demonstrations the
     # exact eef position identifies where a demonstration was, so an unregularized network was seen to imitate
     # from the state alone and ignore the cameras (README, "Demo results").
@@ -43,6 +48,8 @@ class WorldDiTConfig:
     def __post_init__(self) -> None:
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if self.loss_reduction not in LOSS_REDUCTIONS:
+            raise ValueError(f"loss_reduction {self.loss_reduction!r}: choose from {LOSS_REDUCTIONS}")
 
     @property
     def context_tokens(self) -> int:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Callable, Optional
 
 import torch
-import torch.nn.functional as F
 
 from .worlddit import WorldDiT
 
@@ -29,20 +28,28 @@ def noisy_pair(y: torch.Tensor, generator: Optional[torch.Generator] = None,
     return (1 - t) * eps + t * y, tau, y - eps
 
 
+def squared_error(v: torch.Tensor, target: torch.Tensor, reduction: str) -> torch.Tensor:
+    """Mean of (v - target)^2 over all elements ("mean"), or its sum over each sample's elements averaged
+    over the batch ("sum": the mean times the elements per sample, exactly)."""
+    err = (v.float() - target.float()).square()
+    return err.mean() if reduction == "mean" else err.flatten(1).sum(1).mean()
+
+
 def flow_matching_loss(net: WorldDiT, obs: dict[str, torch.Tensor], actions: torch.Tensor,
                        rgb_target: Optional[torch.Tensor], generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
     """Normalized actions (B, H, 7) and RGB targets (B, 128, 768), each with its own tau.
-    Returns {"loss": w_action * L_action + w_rgb * L_rgb, "loss_action", "loss_rgb"} (L_rgb = 0 without RGB)."""
+    Returns {"loss": w_action * L_action + w_rgb * L_rgb, "loss_action", "loss_rgb"} (L_rgb = 0 without RGB),
+    each L reduced as config.loss_reduction says."""
     config = net.config
     x_a, tau_a, target_a = noisy_pair(actions, generator)
     if config.use_rgb:
         x_r, tau_r, target_r = noisy_pair(rgb_target, generator)
         v_a, v_r = net(obs, x_a, tau_a, x_r, tau_r)
-        loss_rgb = F.mse_loss(v_r.float(), target_r.float())
+        loss_rgb = squared_error(v_r, target_r, config.loss_reduction)
     else:
         v_a, _ = net(obs, x_a, tau_a)
         loss_rgb = torch.zeros((), device=actions.device)
-    loss_action = F.mse_loss(v_a.float(), target_a.float())
+    loss_action = squared_error(v_a, target_a, config.loss_reduction)
     return {"loss": config.w_action * loss_action + config.w_rgb * loss_rgb,
             "loss_action": loss_action, "loss_rgb": loss_rgb}
 

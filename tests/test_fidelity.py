@@ -1,0 +1,157 @@
+"""Where a reproduction of the paper on other hardware would silently differ from it: the global batch on any
+process count, the dry-run plan, the fine-tuning statistics, the loss's reduction. CPU only, tiny caches."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+import cli
+from cache_schemas import open_cache
+from common.errors import ConfigError
+from model import WorldDiTPolicy
+from model.io import load_policy
+from test_model import CFG, make_batch, make_stats, randomized
+from test_train import cache_dir, edited_copy, tiny  # noqa: F401  (cache_dir is a fixture)
+from training import TrainConfig, Trainer, train
+from training.loader import micro_batches
+
+
+# ---- the global batch ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("preset, micro, global_batch", [("paper", 40, 640), ("paper-finetune", 32, 512)])
+def test_paper_presets_train_with_the_papers_global_batch_on_any_world(preset, micro, global_batch):
+    cfg = TrainConfig.preset(preset)
+    assert (cfg.batch_size, cfg.global_batch, cfg.lr) == (micro, global_batch, 1e-4)
+    for world, accum in ((1, global_batch // micro), (8, 2), (2, global_batch // micro // 2)):
+        resolved = cfg.for_world(world)
+        assert resolved.grad_accum == accum and resolved.batch_size * accum * world == global_batch
+        assert resolved.lr == cfg.lr  # the paper's lr, whatever the accumulation
+    assert TrainConfig.preset(preset, global_batch=micro * 3).for_world(1).grad_accum == 3
+
+
+def test_a_global_batch_that_does_not_divide_is_refused():
+    with pytest.raises(ConfigError, match="not a multiple of micro-batch 40 x 3 ranks"):
+        TrainConfig.preset("paper").for_world(3)
+    with pytest.raises(ConfigError, match="--grad-accum 4"):
+        TrainConfig.preset("paper", grad_accum=4).for_world(1)
+    assert TrainConfig.preset("paper", grad_accum=16).for_world(1).grad_accum == 16  # agrees: accepted
+    assert TrainConfig.preset("tiny", grad_accum=3).for_world(2).grad_accum == 3     # no global batch: free
+
+
+def test_the_trainer_steps_with_the_global_batch(cache_dir, tmp_path):
+    trainer = Trainer(tiny(cache_dir, tmp_path / "run", batch_size=2, global_batch=6))
+    assert trainer.cfg.grad_accum == trainer.order.grad_accum == 3
+    assert trainer.order.steps_per_epoch == len(trainer.order.windows) // 6
+
+
+# ---- the dry run -----------------------------------------------------------------------------------------
+def tree(*roots: Path) -> dict:
+    return {p: (p.stat().st_size, p.stat().st_mtime_ns) for r in roots for p in sorted(r.rglob("*"))}
+
+
+def test_dry_run_prints_the_plan_and_writes_nothing(cache_dir, tmp_path):
+    out = tmp_path / "run"
+    before = tree(tmp_path, cache_dir)
+    args = ["train", "--cache", str(cache_dir), "--out", str(out), "--preset", "tiny", "--device", "cpu",
+            "--batch-size", "2", "--global-batch", "4", "--dry-run"]
+    result = CliRunner().invoke(cli.app, args)
+    assert result.exit_code == 0, result.output
+    assert tree(tmp_path, cache_dir) == before and not out.exists()
+    trainer = Trainer(tiny(cache_dir, out, batch_size=2, global_batch=4))
+    assert result.output.strip() == trainer.plan()
+    windows = len(trainer.order.windows)
+    assert f"{windows} train windows" in result.output
+    assert "global batch 4 = 2 micro x 2 accumulation x 1 world" in result.output
+    assert f"{windows // 4} steps/epoch" in result.output
+
+
+# ---- normalization statistics when fine-tuning --------------------------------------------------------------
+def shifted_stats(manifest: dict) -> None:
+    """Another suite's statistics: every action and state mean moved, every std doubled."""
+    for key in ("action", "state_ee", "state_gripper"):
+        s = manifest["stats"][key]
+        s["mean"] = [m + 0.5 for m in s["mean"]]
+        s["std"] = [2 * v for v in s["std"]]
+
+
+@pytest.mark.parametrize("stats", ["caches", "init"])
+def test_the_fine_tuned_checkpoint_holds_the_chosen_statistics(cache_dir, tmp_path, stats):
+    pretrained = train(tiny(cache_dir, tmp_path / "pre", max_steps=1, val_every=100))
+    suite = edited_copy(cache_dir, tmp_path / "suite", shifted_stats)
+    tuned = train(tiny(suite, tmp_path / "tune", init=pretrained, stats=stats, max_steps=1, val_every=100))
+    expected = (open_cache(suite) if stats == "caches" else open_cache(cache_dir)).stats
+    policy, _ = load_policy(tuned)
+    for key in ("action", "state_ee", "state_gripper"):
+        assert policy.stats[key]["mean"] == expected[key]["mean"]
+        torch.testing.assert_close(policy.normalizers[key].mean, torch.tensor(expected[key]["mean"]))
+    assert open_cache(suite).stats["action"]["mean"] != open_cache(cache_dir).stats["action"]["mean"]
+    # a resumed fine-tune keeps them
+    resumed = Trainer(tiny(suite, tmp_path / "tune", init=pretrained, stats=stats, max_steps=1, val_every=100,
+                           resume=True))
+    assert resumed.step == 1 and resumed.policy.stats["action"]["mean"] == expected["action"]["mean"]
+
+
+def test_init_statistics_need_an_init_checkpoint(cache_dir, tmp_path):
+    with pytest.raises(ConfigError, match="--stats init .* pass --init"):
+        tiny(cache_dir, tmp_path, stats="init")
+    with pytest.raises(ConfigError, match="choose from"):
+        tiny(cache_dir, tmp_path, stats="suite")
+
+
+# ---- the loss's reduction and each term's share of the gradient --------------------------------------------
+def test_the_sum_reduction_scales_each_term_by_its_elements_per_sample():
+    policies = {}
+    for reduction in ("mean", "sum"):
+        policies[reduction] = WorldDiTPolicy(replace(CFG, loss_reduction=reduction), make_stats())
+        randomized(policies[reduction].net)
+        policies[reduction].net.load_state_dict(policies["mean"].net.state_dict())
+    losses = {r: p.compute_loss(make_batch(), torch.Generator().manual_seed(5)) for r, p in policies.items()}
+    action, rgb = CFG.horizon * CFG.action_dim, CFG.rgb_tokens * CFG.rgb_patch_dim  # the paper's: 49 and 98304
+    assert (action, rgb) == (49, 98304)
+    torch.testing.assert_close(losses["sum"]["loss_action"], action * losses["mean"]["loss_action"])
+    torch.testing.assert_close(losses["sum"]["loss_rgb"], rgb * losses["mean"]["loss_rgb"])
+    expected = CFG.w_action * action * losses["mean"]["loss_action"] + CFG.w_rgb * rgb * losses["mean"]["loss_rgb"]
+    torch.testing.assert_close(losses["sum"]["loss"], expected)
+    with pytest.raises(ValueError, match="loss_reduction"):
+        replace(CFG, loss_reduction="norm")
+
+
+def manual_shares(trainer: Trainer, batch: dict, seed: int) -> dict[str, float]:
+    """The shares from two separate backward passes into .grad."""
+    grads, net = {}, trainer.policy.config
+    for name, w in (("action", net.w_action), ("rgb", net.w_rgb)):
+        trainer.policy.zero_grad()
+        (w * trainer.policy.compute_loss(batch, torch.Generator().manual_seed(seed))[f"loss_{name}"]).backward()
+        grads[name] = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).flatten()
+                                 for p in trainer.policy.parameters()])
+    total = grads["action"] + grads["rgb"]
+    return {f"grad_share_{k}": (g @ total / total.square().sum()).item() for k, g in grads.items()}
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+def test_gradient_shares_are_logged_and_leave_training_alone(cache_dir, tmp_path, reduction):
+    runs = {}
+    for every in (1, 100):
+        out = tmp_path / f"log{every}"
+        runs[every] = train(tiny(cache_dir, out, max_steps=3, log_every=every, val_every=100,
+                                 loss_reduction=reduction))
+    a, b = load_file(str(runs[1] / "model.safetensors")), load_file(str(runs[100] / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)  # measuring the shares changed nothing
+    rows = [json.loads(line) for line in (tmp_path / "log1" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 3
+    for row in rows:
+        assert row["grad_share_action"] + row["grad_share_rgb"] == pytest.approx(1, abs=1e-4)
+
+    trainer = Trainer(tiny(cache_dir, tmp_path / "probe", loss_reduction=reduction))
+    randomized(trainer.policy.net)  # shared weights, so the terms' gradients overlap
+    batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
+    shares = trainer.gradient_shares(batch, torch.Generator().manual_seed(3))
+    expected = manual_shares(trainer, batch, 3)
+    assert shares == pytest.approx(expected, rel=1e-4, abs=1e-6)
+    assert 0 < shares["grad_share_rgb"] < 1
