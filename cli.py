@@ -3,51 +3,191 @@ package's config dataclass and calls that package; no logic lives here."""
 
 from __future__ import annotations
 
+import difflib
+import os
+import shlex
+import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+from typer.core import TyperGroup
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False)
+from common.devices import DEVICE_NAMES, check_device_name
+from common.errors import ConfigError, UserError
+from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, SUITES
+
+DEBUG_ENV = "WORLDDIT_DEBUG"  # set (or pass --debug) for a traceback with every error
+EXIT_REFUSED, EXIT_INTERRUPTED = 1, 130
+# Commands that continue an interrupted run with --resume; the others resume when run again unchanged.
+RESUMED_WITH_FLAG = ("train", "eval")
+# Usage errors (unknown options, bad values) are BadParameter's base class, whichever click typer runs on.
+UsageError = typer.BadParameter.__mro__[1]
+
+
+class _Commands(TyperGroup):
+    """Every refusal as one line `worlddit: error: ...` on stderr: the project's own errors (common.errors) and
+    usage errors; Ctrl-C as the command that resumes. Tracebacks are for bugs, or asked for with --debug."""
+
+    def main(self, args=None, *rest, **kwargs):
+        self.argv = list(sys.argv[1:] if args is None else args)
+        return super().main(args, *rest, **kwargs)
+
+    def invoke(self, ctx: typer.Context):
+        try:
+            return super().invoke(ctx)
+        except UsageError as e:
+            command = f" {ctx.invoked_subcommand}" if ctx.invoked_subcommand else ""
+            _fail(f"{e.format_message()} (see: worlddit{command} --help)", e.exit_code)
+        except (UserError, FileNotFoundError, FileExistsError, NotADirectoryError) as e:
+            if os.environ.get(DEBUG_ENV):
+                raise
+            _fail(str(e), EXIT_REFUSED)
+        except KeyboardInterrupt:
+            argv = [a for a in self.argv if a != "--debug"]
+            if ctx.invoked_subcommand in RESUMED_WITH_FLAG and "--resume" not in argv:
+                argv.append("--resume")
+            typer.echo(f"\nworlddit: interrupted; to continue, run: {shlex.join(['worlddit', *argv])}", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _fail(message: str, code: int):
+    typer.echo(f"worlddit: error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+app = typer.Typer(cls=_Commands, add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False)
+
+
+@app.callback()
+def _options(debug: bool = typer.Option(False, "--debug", help="Show a traceback with every error.")) -> None:
+    """WorldDiT: stage one `cache`, stage two `train`, stage three `eval` (each `--help` lists its options)."""
+    if debug:
+        os.environ[DEBUG_ENV] = "1"
 
 
 def _ints(csv: Optional[str]) -> Optional[List[int]]:
-    return None if csv in (None, "") else [int(x) for x in csv.split(",")]
+    try:
+        return None if csv in (None, "") else [int(x) for x in csv.split(",")]
+    except ValueError:
+        raise ConfigError(f"{csv!r}: expected comma-separated integers, e.g. 0,3") from None
+
+
+def _device(name: Optional[str]) -> Optional[str]:
+    """Option callback: a device name this program runs on (None: the config's default)."""
+    try:
+        return None if name is None else check_device_name(name)
+    except ConfigError as e:
+        raise typer.BadParameter(str(e)) from None
+
+
+def _checkpoint(path: Optional[Path]) -> Optional[Path]:
+    """Option callback: a checkpoint folder, or a run folder meaning its newest checkpoint."""
+    from model.io import CheckpointFormatError, resolve_checkpoint
+
+    try:
+        return None if path is None else resolve_checkpoint(path)
+    except CheckpointFormatError as e:
+        raise typer.BadParameter(str(e)) from None
+
+
+def _choice(values):
+    """Option callback accepting one of `values` (a dict: its keys; a callable returning them, imported only
+    when the option is checked), suggesting the closest on a typo."""
+
+    def check(value: Optional[str]) -> Optional[str]:
+        found = values() if callable(values) else values
+        names = sorted(found) if isinstance(found, dict) else list(found)
+        if value is None or value in names:
+            return value
+        close = difflib.get_close_matches(value, names, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(names)}; {hint}".rstrip("; "))
+
+    return check
+
+
+def _fraction(value: float) -> float:
+    """Option callback: a fraction in [0, 1)."""
+    if not 0.0 <= value < 1.0:
+        raise typer.BadParameter(f"{value} is outside [0, 1)")
+    return value
+
+CUSTOM_SUITE = "custom"
+COMPUTE_DTYPES = ("auto", "float32", "bfloat16", "float16")
+
+
+def _network_presets() -> dict:
+    from model.config import PRESETS
+
+    return PRESETS
+
+
+def _train_presets() -> dict:
+    from training.config import PRESETS
+
+    return PRESETS
 
 
 # ---- stage one -----------------------------------------------------------------------------------------
 @app.command()
 def cache(
-    raw_dir: Path = typer.Argument(..., help="Directory of one suite's *_demo.hdf5 files (one per task)."),
-    suite: str = typer.Option(..., help="Suite name recorded in the manifest, e.g. libero_90."),
+    raw_dir: Path = typer.Argument(..., exists=True, help="One suite's *_demo.hdf5 files (original or openvla's "
+                                   "regenerated no_noops), or a LeRobot v2.x / v3.0 dataset directory."),
+    suite: str = typer.Option(..., callback=_choice((*SUITES, CUSTOM_SUITE)),
+                               help=f"LIBERO suite of the data ({CUSTOM_SUITE}: data of no LIBERO suite)."),
     out: Path = typer.Option(..., help="Cache directory to create or complete."),
     image_encoder: str = typer.Option("vit_base_patch16_224.mae", help="timm model name (patch 16, 224)."),
     image_weights: Optional[Path] = typer.Option(None, help="Local safetensors file; default: timm hub loading."),
     text_encoder: str = typer.Option("openai/clip-vit-base-patch32", help="HF hub id or save_pretrained dir."),
     random_weights: bool = typer.Option(False, help="Random encoder weights (tests, smoke runs); recorded."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
-    dtype: str = typer.Option("auto", help="auto | float32 | bfloat16 | float16 (encoder compute dtype)."),
+    device: str = typer.Option("auto", callback=_device, help=DEVICE_NAMES),
+    dtype: str = typer.Option("auto", callback=_choice(COMPUTE_DTYPES),
+                              help="Encoder compute dtype; auto: bfloat16 on CUDA, float32 on a CPU."),
     batch_size: int = typer.Option(64, help="Frames per encoder forward, batched across episodes."),
     episodes_per_shard: int = typer.Option(50),
     max_episodes: Optional[int] = typer.Option(None, help="Cache only the first N episodes (smoke runs)."),
-    val_fraction: float = typer.Option(0.02, help="Fraction of episodes held out, chosen per episode."),
+    val_fraction: float = typer.Option(0.02, callback=_fraction,
+                                       help="Fraction of episodes held out, chosen per episode, in [0, 1)."),
     workers: int = typer.Option(1, help="Processes writing different shards in parallel."),
-    overwrite: bool = typer.Option(False, help="Replace an existing cache built with another configuration."),
+    overwrite: bool = typer.Option(False, help="Replace an existing cache built with another configuration "
+                                   "(only a folder holding a cache's build.json; the cache's own files only)."),
+    repair: bool = typer.Option(False, help="Verify every chunk of the finished cache in --out and rebuild the "
+                                "damaged shards (what `worlddit inspect` reports)."),
     drop_noops: bool = typer.Option(False, help="Drop no-op actions (|a[:6]| < 1e-4, gripper unchanged)."),
+    token_dtype: Optional[str] = typer.Option(
+        None, callback=_choice(lambda: __import__("cache_schemas.v2").v2.TOKEN_DTYPES), help="Image tokens stored as float16 (default) or int8 (per-channel and per-token scales, about "
+                   "half the bytes)."),
+    force: bool = typer.Option(False, help="Build even when the disk's free space is below the projected size."),
+    source: Optional[str] = typer.Option(
+        None, callback=_choice(lambda: __import__("pipeline.sources").sources.SOURCE_KINDS),
+        help="What RAW_DIR holds: auto (detected from its contents), libero-hdf5 or lerobot."),
+    camera_keys: Optional[str] = typer.Option(None, help="A LeRobot dataset's PRIMARY,WRIST camera features "
+                                              "(default: detected, e.g. observation.images.image,...wrist_image)."),
 ) -> None:
-    """Stage one: raw LIBERO HDF5 -> frozen embeddings, RGB targets and window index as Zarr shards."""
+    """Stage one: LIBERO HDF5 or a LeRobot dataset -> frozen embeddings, RGB targets and window index as Zarr
+    shards."""
     from pipeline.build import CacheConfig, build_cache
 
     build_cache(CacheConfig(
         raw_dir=raw_dir, suite=suite, out=out, image_encoder=image_encoder, image_weights=image_weights,
         text_encoder=text_encoder, random_weights=random_weights, device=device, dtype=dtype,
         batch_size=batch_size, episodes_per_shard=episodes_per_shard, max_episodes=max_episodes,
-        val_fraction=val_fraction, workers=workers, overwrite=overwrite, drop_noops=drop_noops,
+        val_fraction=val_fraction, workers=workers, overwrite=overwrite, repair=repair, drop_noops=drop_noops,
+        token_dtype=token_dtype or CacheConfig.token_dtype, force=force, source=source or CacheConfig.source,
+        camera_keys=_camera_keys(camera_keys),
     ))
 
 
+def _camera_keys(csv: Optional[str]) -> Optional[tuple]:
+    keys = None if csv is None else tuple(k.strip() for k in csv.split(","))
+    if keys is not None and (len(keys) != 2 or not all(keys)):
+        raise typer.BadParameter(f"{csv!r}: expected PRIMARY,WRIST (two feature names)", param_hint="--camera-keys")
+    return keys
+
+
 @app.command()
-def inspect(cache_dir: Path = typer.Argument(..., help="A cache directory written by `worlddit cache`.")) -> None:
+def inspect(cache_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="A cache directory written by `worlddit cache`.")) -> None:
     """Summarize a cache and validate every shard (checksums included)."""
     from cache_schemas.inspect import inspect_cache
 
@@ -60,12 +200,13 @@ def tiny_encoders(out: Path = typer.Argument(..., help="Directory for image.safe
     from pipeline.tiny_encoders import TINY_VIT, save_tiny_encoders
 
     paths = save_tiny_encoders(out)
-    typer.echo(f"--image-encoder {TINY_VIT} --image-weights {paths['image']} --text-encoder {paths['text']}")
+    typer.echo(f"tiny random encoders written to {out}; pass them to `worlddit cache` as:")
+    typer.echo(f"  --image-encoder {TINY_VIT} --image-weights {paths['image']} --text-encoder {paths['text']}")
 
 
 @app.command("pretrain-encoder")
 def pretrain_encoder(
-    sources: list[Path] = typer.Argument(..., help="Directories of *_demo.hdf5 and/or *_frames.hdf5 files "
+    sources: list[Path] = typer.Argument(..., exists=True, help="Directories of *_demo.hdf5 and/or *_frames.hdf5 files "
                                           "(worlddit demo-frames) whose frames to learn from."),
     out: Path = typer.Option(..., help="Encoder weights to write (safetensors, timm layout)."),
     encoder: str = typer.Option("vit_micro_patch16_224", help="timm ViT name (patch 16, 224)."),
@@ -74,7 +215,7 @@ def pretrain_encoder(
     lr: float = typer.Option(1e-3),
     mask_ratio: float = typer.Option(0.75),
     frame_stride: int = typer.Option(2, help="Use every n-th frame of every demo (frames files: all)."),
-    device: str = typer.Option("auto"),
+    device: str = typer.Option("auto", callback=_device, help=DEVICE_NAMES),
     seed: int = typer.Option(0),
 ) -> None:
     """Pretrain a small image encoder as a masked autoencoder on simulator frames (no download needed)."""
@@ -85,31 +226,36 @@ def pretrain_encoder(
                   mask_ratio=mask_ratio, frame_stride=frame_stride, device=device, seed=seed))
 
 
-# ---- network (issue 3): `params` -------------------------------------------------------------------------
+# ---- network: `params` ------------------------------------------------------------------------------------
 @app.command()
 def params(
-    preset: str = typer.Option("paper", help="Network preset: paper | demo | tiny."),
+    preset: str = typer.Option("paper", callback=_choice(lambda: {**_network_presets(), **_train_presets()}),
+                               help="A training preset (its network) or a network preset: paper, paper-finetune, "
+                                    "demo, tiny."),
     as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON."),
 ) -> None:
     """Parameters per module, trainable and frozen, beside the paper's 135.107M trainable / 399.084M total."""
     import json
 
-    from model.config import PRESETS
     from model.params import format_report, param_report
 
-    if preset not in PRESETS:
-        raise typer.BadParameter(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}", param_hint="--preset")
-    report = param_report(PRESETS[preset]())
+    train_presets = _train_presets()
+    network = train_presets[preset].model if preset in train_presets else preset
+    report = param_report(_network_presets()[network]())
     typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
 
 
-# ---- stage two (issue 4): `train` ------------------------------------------------------------------------
+# ---- stage two: `train` ------------------------------------------------------------------------------------
 @app.command()
 def train(
-    cache: List[Path] = typer.Option(..., help="Cache directory (repeatable: caches of the same encoders pool)."),
+    cache: List[Path] = typer.Option(..., exists=True, file_okay=False,
+                                     help="Cache directory (repeatable: caches of the same encoders pool)."),
     out: Path = typer.Option(..., help="Run directory: checkpoints/, metrics.jsonl, tensorboard/."),
-    preset: str = typer.Option("paper", help="Training preset: paper | paper-finetune | demo (CPU demo) | tiny (tests, smoke runs)."),
-    init: Optional[Path] = typer.Option(None, help="Checkpoint to fine-tune from (its weights)."),
+    preset: str = typer.Option("paper", callback=_choice(_train_presets),
+                               help="Training preset (network, length, batch, schedule): paper, paper-finetune, "
+                                    "demo (the CPU demo), tiny (tests, smoke runs)."),
+    init: Optional[Path] = typer.Option(None, callback=_checkpoint,
+                                        help="Checkpoint (or run folder) to fine-tune from (its weights)."),
     stats: Optional[str] = typer.Option(None, help="Normalization statistics with --init: caches (those of the "
                                         "caches trained on; default) | init (the --init checkpoint's)."),
     resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
@@ -125,13 +271,14 @@ def train(
     bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (default: on for CUDA)."),
     ema_decay: Optional[float] = typer.Option(None, help="Keep an EMA of the weights (saved as CKPT/ema)."),
     compile: bool = typer.Option(False, "--compile", help="torch.compile the network."),
-    shuffle: Optional[str] = typer.Option(None, help="window (global permutation) | episode (episode buffer)."),
+    shuffle: Optional[str] = typer.Option(None, callback=_choice(("window", "episode")),
+                                          help="window (global permutation) | episode (episode buffer)."),
     workers: Optional[int] = typer.Option(None, help="Loader threads per rank (reading and cutting batches)."),
     val_every: Optional[int] = typer.Option(None, help="Validation loss every N steps."),
     save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps."),
     keep: Optional[int] = typer.Option(None, help="Keep the last K checkpoints."),
     log_every: Optional[int] = typer.Option(None, help="metrics.jsonl / TensorBoard every N steps."),
-    device: Optional[str] = typer.Option(None, help="auto | cpu | cuda (torchrun: cuda:LOCAL_RANK)."),
+    device: Optional[str] = typer.Option(None, callback=_device, help=f"{DEVICE_NAMES} (torchrun: cuda:LOCAL_RANK)."),
     seed: Optional[int] = typer.Option(None),
     context_steps: Optional[int] = typer.Option(None, help="C: observation steps per window (default 3)."),
     horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default 7)."),
@@ -140,6 +287,9 @@ def train(
     rgb_patches: Optional[int] = typer.Option(
         None, help="RGB patches per camera the world objective predicts: an evenly spaced sub-grid of the "
                    "cached 8x8 (16 = 4x4; default: all 64)."),
+    pad_start: Optional[bool] = typer.Option(
+        None, "--pad-start/--no-pad-start", help="Also train on the C - 1 windows per episode whose context "
+        "repeats the first frame, as the evaluator's first steps do (default: the preset's; paper presets on)."),
     loss_reduction: Optional[str] = typer.Option(
         None, help="mean (over elements; default) | sum (per sample: the paper's squared norms, which weighs RGB "
                    "about 2000x more against actions)."),
@@ -154,8 +304,8 @@ def train(
         max_steps=max_steps, batch_size=batch_size, global_batch=global_batch, grad_accum=grad_accum, lr=lr,
         bf16=bf16, ema_decay=ema_decay, compile=compile or None, shuffle=shuffle, workers=workers,
         val_every=val_every, save_every=save_every, keep=keep, log_every=log_every, device=device, seed=seed,
-        context_steps=context_steps, horizon=horizon, state_noise=state_noise, rgb_patches=rgb_patches,
-        loss_reduction=loss_reduction)
+        context_steps=context_steps, horizon=horizon, pad_start=pad_start, state_noise=state_noise,
+        rgb_patches=rgb_patches, loss_reduction=loss_reduction)
     trainer = Trainer(cfg)
     if dry_run:
         typer.echo(trainer.plan())
@@ -165,9 +315,11 @@ def train(
 
 @app.command("probe-inputs")
 def probe_inputs(
-    checkpoint: Path = typer.Argument(..., help="Policy checkpoint directory."),
-    cache: List[Path] = typer.Option(..., help="Cache directory (repeat for several), as trained on."),
-    split: str = typer.Option("val", help="Windows of this split: val | train."),
+    checkpoint: Path = typer.Argument(..., callback=_checkpoint, help="Policy checkpoint (or run) directory."),
+    cache: List[Path] = typer.Option(..., exists=True, file_okay=False,
+                                     help="Cache directory (repeat for several), as trained on."),
+    split: str = typer.Option("val", callback=_choice(("val", "train")),
+                              help="Windows of this split (val falls back to train when it has none)."),
     windows: int = typer.Option(256, help="Evenly spaced windows probed."),
     seed: int = typer.Option(0, help="Sampling noise seed (the same for every prediction)."),
 ) -> None:
@@ -179,21 +331,21 @@ def probe_inputs(
         typer.echo(f"{group:16s} {value:6.3f}")
 
 
-# ---- stage three (issue 5): `eval` -----------------------------------------------------------------------
-from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK  # noqa: E402  (constants only: cheap)
+# ---- stage three: `eval` -------------------------------------------------------------------------------------
 
 
 @app.command("eval")
 def eval_(
-    checkpoint: Path = typer.Argument(..., help="Policy checkpoint directory (model.safetensors + config.json)."),
-    suite: str = typer.Option(..., help="libero_spatial | libero_object | libero_goal | libero_10 | libero_90"),
+    checkpoint: Path = typer.Argument(..., callback=_checkpoint,
+                                      help="Policy checkpoint directory, or a run folder (its checkpoints/last)."),
+    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
     out: Path = typer.Option(..., help="Output directory: results.jsonl, summary.json, videos/, mcap/."),
     tasks: Optional[str] = typer.Option(None, help="Comma-separated task indices, e.g. 0,3; default: all."),
     episodes_per_task: int = typer.Option(INIT_STATES_PER_TASK, help="Episodes per task, one per init state."),
     first_init: int = typer.Option(0, help="First init state index."),
     num_envs: int = typer.Option(1, help="Simulator worker processes (one batched policy call across them)."),
     max_steps: Optional[int] = typer.Option(None, help="Policy steps per episode; default: the suite's limit."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda (torchrun: cuda:LOCAL_RANK)."),
+    device: str = typer.Option("auto", callback=_device, help=f"{DEVICE_NAMES} (torchrun: cuda:LOCAL_RANK)."),
     video: bool = typer.Option(False, help="Write an mp4 per episode (both cameras, step and outcome)."),
     mcap: bool = typer.Option(False, help="Write an MCAP per episode (cameras, actions, state, chunks)."),
     resume: bool = typer.Option(False, help="Continue the run in --out, skipping finished episodes."),
@@ -213,10 +365,10 @@ def eval_(
     ))
 
 
-# ---- demo (issue 6): `demo-data` ------------------------------------------------------------------------
+# ---- the embedded demo: `demo-data`, `demo-frames` -------------------------------------------------------
 @app.command("demo-data")
 def demo_data(
-    suite: str = typer.Option(..., help="LIBERO suite, e.g. libero_spatial."),
+    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
     out: Path = typer.Option(..., help="Directory for the raw `<TASK_NAME>_demo.hdf5` files (one per task)."),
     tasks: str = typer.Option("0", help="Comma-separated task indices within the suite."),
     episodes: int = typer.Option(50, help="Init states tried per task; only successful episodes are kept."),
@@ -236,7 +388,7 @@ def demo_data(
 
 @app.command("demo-frames")
 def demo_frames(
-    suite: str = typer.Option(..., help="LIBERO suite, e.g. libero_spatial."),
+    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
     out: Path = typer.Option(..., help="Directory for the `<TASK_NAME>_frames.hdf5` files (one per task)."),
     tasks: str = typer.Option("0", help="Comma-separated task indices within the suite."),
     episodes: int = typer.Option(40, help="Init states per task."),
@@ -251,5 +403,5 @@ def demo_frames(
                                    first_init=first_init, stride=stride, workers=workers))
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # torchrun -m cli ...
     app()

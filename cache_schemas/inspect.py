@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from tqdm import tqdm
+from common.progress import progress
 
 from cache_schemas.reader import Cache
 from cache_schemas.validate import CacheError
@@ -47,9 +47,10 @@ def inspect_cache(root: Path) -> bool:
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
-    problems = cache.check_shards(deep=True, progress=lambda xs: tqdm(xs, desc="validating", unit="shard"))
+    problems = cache.check_shards(deep=True, progress=lambda xs: progress(xs, desc="validating", unit="shard"))
     for p in problems:
         print(f"INVALID: {p}")
     print("valid: every shard complete, every chunk's crc32c verified" if not problems
-          else f"{len(problems)} problem(s)")
+          else f"{len(problems)} problem(s); the same `worlddit cache` command with --repair rebuilds the damaged "
+               f"shards")
     return not problems

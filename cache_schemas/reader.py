@@ -1,5 +1,7 @@
-"""The one cache reader: opens a version-1 cache, validates it, and serves frame slices to stage two or to a
-user's own ablation. Zarr groups are opened lazily per process, so a reader can be handed to DataLoader workers."""
+"""The one cache reader: opens a cache, validates it, and serves frame slices to stage two or to a user's own
+ablation: `frames` in the values of the batch contract (normalized RGB targets, float tokens: what version 1
+stored), `raw_frames` as stored (the training loader's fast path, decoded on the training device). Zarr groups
+are opened lazily per process, so a reader can be handed to DataLoader workers."""
 
 from __future__ import annotations
 
@@ -11,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cache_schemas import v1
+import torch
+
+from cache_schemas import v1, v2
 from cache_schemas.shard_reader import FrameArray, open_frame_array
 from cache_schemas.validate import CacheError, check_manifest, check_shard, check_table
 
@@ -36,7 +40,9 @@ class Cache:
                 else "not a WorldDiT cache directory"))
         self.manifest = json.loads(manifest_path.read_text())
         check_manifest(self.manifest, manifest_path)
-        self.dims = v1.dims_from_manifest(self.manifest)
+        self.dims = v2.dims(v1.dims_from_manifest(self.manifest))
+        self.token_dtype = v2.token_dtype_of(self.manifest)
+        self.specs = {s.name: s for s in v2.frame_arrays(self.token_dtype)}
         self.episodes = read_table(self.root / v1.EPISODES)
         self.windows = read_table(self.root / v1.WINDOWS)
         tasks = read_table(self.root / v1.TASKS)
@@ -62,9 +68,9 @@ class Cache:
 
     @cached_property
     def task_instructions(self) -> dict[str, str]:
-        """LIBERO task name (from each episode's source file) -> the instruction its text embedding encodes."""
+        """LIBERO task name (v1.episode_task_names) -> the instruction its text embedding encodes."""
         e = self.episodes
-        return {v1.task_name(str(f)): self.instructions[int(t)] for f, t in zip(e["source_file"], e["task_index"])}
+        return {name: self.instructions[int(t)] for name, t in zip(v1.episode_task_names(e), e["task_index"])}
 
     @cached_property
     def text_embeds(self) -> np.ndarray:
@@ -94,7 +100,7 @@ class Cache:
             if not path.is_dir():
                 problems.append(f"{path.name}: missing")
                 continue
-            problems += check_shard(self.group(shard), path, frames, self.dims, deep=deep)
+            problems += check_shard(self.group(shard), path, frames, self.specs.values(), self.dims, deep=deep)
         return problems
 
     def group(self, shard: int):
@@ -117,10 +123,22 @@ class Cache:
     def _row_of(self) -> dict[int, int]:
         return {int(ep): row for row, ep in enumerate(self.episodes["episode_index"])}
 
-    def frames(self, episode_index: int, name: str, start: int, stop: int, out: np.ndarray | None = None
-               ) -> np.ndarray:
-        """Frames [start, stop) of one episode from array `name` (one read call); with `out` (a C-contiguous
-        array of the frames' shape and dtype, e.g. a slot of a batch), read into it without another copy."""
+    def frames(self, episode_index: int, name: str, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of one episode from array `name` in the values of the batch contract, as
+        version 1 stored them: RGB targets normalized (float16), image tokens float16 (int8 dequantized)."""
+        raw = torch.from_numpy(self.raw_frames(episode_index, name, start, stop))
+        if name.startswith("rgb_target/"):
+            return v2.normalize_targets(raw, self.manifest["preprocessing"]).to(torch.float16).numpy()
+        if name.startswith("image_tokens/") and self.token_dtype == "int8":
+            scales = torch.from_numpy(self.raw_frames(episode_index, v2.scales_name(name), start, stop))
+            return v2.dequantize_tokens(raw, scales).to(torch.float16).numpy()
+        return raw.numpy()
+
+    def raw_frames(self, episode_index: int, name: str, start: int, stop: int, out: np.ndarray | None = None
+                   ) -> np.ndarray:
+        """Frames [start, stop) of one episode from array `name` as stored (one read call); with `out` (a
+        C-contiguous array of the frames' shape and dtype, e.g. a slot of a batch), read into it without
+        another copy."""
         shard, offset, length = self.episode(episode_index)
         if not 0 <= start <= stop <= length:
             raise IndexError(f"episode {episode_index}: frames [{start}, {stop}) outside [0, {length})")
@@ -136,8 +154,8 @@ class Cache:
         return out
 
     def array(self, shard: int, name: str):
-        """Array `name` of a shard, sliceable along frames: the direct v1 shard reader where the layout is
-        v1's, else Zarr. Handles are kept (opening costs ~1.5 ms) and reopened after a fork."""
+        """Array `name` of a shard, sliceable along frames: the direct shard reader where the layout is the
+        cache's, else Zarr. Handles are kept (opening costs ~1.5 ms) and reopened after a fork."""
         group = self.group(shard)  # also resets the handles after a fork
         with self._lock:
             if (shard, name) not in self._arrays:

@@ -1,4 +1,4 @@
-"""A direct reader for the frame arrays version 1 writes: frames [a, b) with one `preadv` per Zarr shard file
+"""A direct reader for the frame arrays the cache writes: frames [a, b) with one `preadv` per Zarr shard file
 touched, instead of Zarr's per-chunk machinery (measured here: ~2 ms per call plus ~0.5 ms per frame, several
 times the raw read of a ViT-B token frame).
 
@@ -11,10 +11,11 @@ At most half the open-file soft limit (up to 1024) of data files are open at onc
 least recently used closed first): a libero_90 cache has about 16k of them (90 shards x 26 files x 7 arrays),
 beyond a common `ulimit -n` of 1024.
 
-It reads exactly the layout `v1.array_layout` declares, as the Zarr v3 sharding spec defines it: inner chunks of
-one frame encoded `bytes` (little endian) + `crc32c`, the index (offset, length as uint64 per chunk) `bytes` +
-`crc32c` at the end of each shard file. `open_frame_array` checks an array's metadata against that layout and
-returns None for anything else, so the caller falls back to Zarr."""
+It reads exactly the layouts `v2.array_layout` declares, as the Zarr v3 sharding spec defines them: inner chunks of
+one frame encoded `bytes` (little endian), optionally `zstd`, then `crc32c`; the index (offset, length as uint64
+per chunk) `bytes` + `crc32c` at the end of each shard file. Raw chunks are read by the kernel straight into the
+caller's array; zstd chunks are read, checked and decompressed into it. `open_frame_array` checks an array's
+metadata against those layouts and returns None for anything else, so the caller falls back to Zarr."""
 
 from __future__ import annotations
 
@@ -28,10 +29,13 @@ from pathlib import Path
 
 import crc32c
 import numpy as np
+from numcodecs import zstd
 
 from cache_schemas.validate import CacheError
 
-_CHUNK_CODECS = [{"name": "bytes", "configuration": {"endian": "little"}}, {"name": "crc32c"}]
+_BYTES = ({"name": "bytes", "configuration": {"endian": "little"}}, {"name": "bytes"})  # the latter: 1-byte dtypes
+_CRC = {"name": "crc32c"}
+_INDEX_CODECS = [_BYTES[0], _CRC]
 _MISSING = np.uint64(2**64 - 1)  # the sharding spec's offset/length of an absent chunk
 
 
@@ -111,17 +115,18 @@ _readers = itertools.count()
 
 
 class FrameArray:
-    """`array[a:b]` over the frame axis of one v1 frame array (read-only, one process: see `open_frame_array`)."""
+    """`array[a:b]` over the frame axis of one frame array (read-only, one process: see `open_frame_array`).
+    `compressed`: its chunks are zstd frames (else raw bytes)."""
 
-    def __init__(self, path: Path, meta: dict):
-        self.path = path
+    def __init__(self, path: Path, meta: dict, compressed: bool = False):
+        self.path, self.compressed = path, compressed
         self.shape = tuple(meta["shape"])
         self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
         self.frames_per_file = meta["chunk_grid"]["configuration"]["chunk_shape"][0]
         self.frame_shape = self.shape[1:]
         self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
         # data file -> (base offset, index): base is the offset of its frame 0 when all its frames are present,
-        # of the right size and back to back (as v1 writes them), and then the index is not kept
+        # raw, of the right size and back to back (as raw arrays are written), and then the index is not kept
         self._layouts: dict[int, tuple[int | None, np.ndarray | None]] = {}
         self._lock = threading.Lock()  # reads (pread) are thread-safe; reading a file's index once needs the lock
         self._verified = np.zeros(self.shape[0], bool)  # frames whose crc32c this reader has checked
@@ -158,7 +163,8 @@ class FrameArray:
             raise CacheError(f"{self._data_file(n)}: shard index damaged (crc32c mismatch)")
         index = np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
         present = index[:min(frames, self.shape[0] - n * frames)]  # the last file's tail holds no frames
-        regular = ((present[:, 0] != _MISSING).all() and (present[:, 1] == self.frame_bytes + 4).all()
+        regular = (not self.compressed and (present[:, 0] != _MISSING).all()
+                   and (present[:, 1] == self.frame_bytes + 4).all()
                    and (np.diff(present[:, 0].astype(np.int64)) == self.frame_bytes + 4).all())
         return (int(present[0, 0]), None) if regular and len(present) else (None, index)
 
@@ -189,18 +195,36 @@ class FrameArray:
                     self._preadv(fd, [b for i in rows for b in (flat[i], crc_bytes[i])], base + first * step)
                 else:
                     offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
-                    if (offsets == _MISSING).any() or (lengths != step).any():
+                    if (offsets == _MISSING).any() or (not self.compressed and (lengths != step).any()):
                         raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
-                    for i, offset in zip(rows, offsets.tolist()):
-                        self._preadv(fd, [flat[i], crc_bytes[i]], offset)
+                    for i, offset, length in zip(rows, offsets.tolist(), lengths.tolist()):
+                        if self.compressed:
+                            self._decompress(fd, offset, length, flat[i], start + i)
+                        else:
+                            self._preadv(fd, [flat[i], crc_bytes[i]], offset)
             finally:
                 OPEN_FILES.release((self._reader, n))
             f += count
+        if self.compressed:  # checked before decompressing
+            return out
         for i in np.flatnonzero(~self._verified[start:stop]).tolist():
             if not _crc_ok(flat[i], int(crcs[i])):
                 raise CacheError(f"{self.path}: frame {start + i}: crc32c mismatch (corrupt data)")
             self._verified[start + i] = True  # threads may race here: at worst a frame is checked twice
         return out
+
+    def _decompress(self, fd: int, offset: int, length: int, into: np.ndarray, frame: int) -> None:
+        """One zstd chunk at `offset` into `into` (a frame's bytes), its crc32c checked on its first read."""
+        chunk = memoryview(bytearray(length))
+        self._preadv(fd, [chunk], offset)
+        if not self._verified[frame]:
+            if not _crc_ok(chunk[:-4], int.from_bytes(chunk[-4:], "little")):
+                raise CacheError(f"{self.path}: frame {frame}: crc32c mismatch (corrupt data)")
+            self._verified[frame] = True
+        try:
+            zstd.decompress(chunk[:-4], into)
+        except RuntimeError as e:
+            raise CacheError(f"{self.path}: frame {frame}: cannot be decompressed ({e})") from None
 
     def _preadv(self, fd: int, buffers: list, offset: int) -> None:
         want = sum(len(b) for b in buffers)
@@ -209,17 +233,20 @@ class FrameArray:
 
 
 def open_frame_array(path: Path) -> FrameArray | None:
-    """A FrameArray when `path` holds exactly the v1 sharded layout, else None (read it with Zarr)."""
+    """A FrameArray when `path` holds exactly one of the cache's sharded layouts, else None (read it with Zarr)."""
     try:
         meta = json.loads((Path(path) / "zarr.json").read_text())
         (codec,) = meta["codecs"]
         cfg = codec["configuration"]
+        chunk_codecs = cfg["codecs"]
+        compressed = len(chunk_codecs) == 3 and chunk_codecs[1]["name"] == "zstd"
         ok = (codec["name"] == "sharding_indexed" and cfg["chunk_shape"][0] == 1
-              and list(cfg["chunk_shape"][1:]) == meta["shape"][1:] and cfg["codecs"] == _CHUNK_CODECS
-              and cfg["index_codecs"] == _CHUNK_CODECS and cfg.get("index_location", "end") == "end"
+              and list(cfg["chunk_shape"][1:]) == meta["shape"][1:] and chunk_codecs[0] in _BYTES
+              and chunk_codecs[-1] == _CRC and len(chunk_codecs) == 2 + compressed
+              and cfg["index_codecs"] == _INDEX_CODECS and cfg.get("index_location", "end") == "end"
               and meta["chunk_key_encoding"] == {"name": "default", "configuration": {"separator": "/"}}
               and meta["chunk_grid"]["configuration"]["chunk_shape"][1:] == meta["shape"][1:]
               and 2 * meta["chunk_grid"]["configuration"]["chunk_shape"][0] <= os.sysconf("SC_IOV_MAX"))
     except (OSError, KeyError, ValueError, TypeError):
         return None
-    return FrameArray(Path(path), meta) if ok else None
+    return FrameArray(Path(path), meta, compressed) if ok else None

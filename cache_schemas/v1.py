@@ -1,4 +1,6 @@
-"""Cache format version 1, as code: the one place both stages read names, shapes, dtypes and codecs from.
+"""The parts of the cache contract that version 1 defined and version 2 kept: the directory layout, the tables,
+the manifest's keys, shard naming and the symbolic dimensions. The frame arrays of the current version (names,
+dtypes, codecs) are in cache_schemas/v2.py.
 
 DESIGN.md, "Cache format (version 1)". Symbolic dimensions: F frames in a shard, T image tokens (1 + 196),
 D image token width, R kept RGB-target patches (64), Q patch size (768), E text embedding width.
@@ -13,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 SCHEMA_NAME = "worlddit-cache"
-SCHEMA_VERSION = 1
 
 MANIFEST = "manifest.json"
 BUILD_CONFIG = "build.json"  # written first: what a re-run must agree with
@@ -30,19 +31,9 @@ class ArraySpec:
     name: str
     shape: tuple  # ints or symbol names
     dtype: str
+    codec: str | None = None  # a compressor before the crc32c, or None: a chunk's bytes are its values
 
 
-FRAME_ARRAYS = (
-    ArraySpec("image_tokens/primary", ("F", "T", "D"), "float16"),
-    ArraySpec("image_tokens/wrist", ("F", "T", "D"), "float16"),
-    ArraySpec("rgb_target/primary", ("F", "R", "Q"), "float16"),
-    ArraySpec("rgb_target/wrist", ("F", "R", "Q"), "float16"),
-    ArraySpec("state/ee", ("F", 6), "float32"),
-    ArraySpec("state/gripper", ("F", 2), "float32"),
-    ArraySpec("state/joint", ("F", 7), "float32"),
-    ArraySpec("action", ("F", 7), "float32"),
-)
-FRAME_ARRAY_NAMES = tuple(a.name for a in FRAME_ARRAYS)
 TEXT_ARRAY = ArraySpec("text_embeds", ("N", "E"), "float32")
 
 # Frames per Zarr shard file (one write, one file). Inside it every frame is its own chunk with its own
@@ -51,11 +42,14 @@ FRAMES_PER_FILE = 256
 
 EPISODE_COLUMNS = {"episode_index": "int64", "shard": "int64", "offset": "int64", "length": "int64",
                    "task_index": "int64", "source_file": "string", "demo_key": "string", "split": "string"}
+# Written for every source; a cache without them (built from HDF5 before they existed) is read with the task
+# name of each row's source_file. origin: where the episode came from, as JSON (pipeline.sources.Source.origin).
+EPISODE_SOURCE_COLUMNS = {"task_name": "string", "origin": "string"}
 WINDOW_COLUMNS = {"window_index": "int64", "episode_index": "int64", "start": "int64", "split": "string"}
 TASK_COLUMNS = {"task_index": "int64", "instruction": "string"}
 SPLITS = ("train", "val")
 
-# Keys every version-1 manifest has; stage two relies on them.
+# Keys every manifest has (since version 1); stage two relies on them.
 MANIFEST_KEYS = ("schema", "schema_version", "suite", "encoders", "preprocessing", "windows", "sources",
                  "counts", "stats", "build")
 
@@ -85,6 +79,14 @@ def task_name(source_file: str) -> str:
     return Path(source_file).name.removesuffix(".hdf5").removesuffix("_demo")
 
 
+def episode_task_names(episodes: dict) -> list[str]:
+    """The LIBERO task name of each row of an episodes table: its `task_name` column (LeRobot sources name
+    their data files by chunk, not by task), else the task name of its HDF5 `source_file`."""
+    if "task_name" in episodes:
+        return [str(name) for name in episodes["task_name"]]
+    return [task_name(str(f)) for f in episodes["source_file"]]
+
+
 def shard_name(shard: int) -> str:
     return f"{shard:05d}.zarr"
 
@@ -99,14 +101,3 @@ def dims_from_manifest(manifest: dict) -> dict:
 
 def concrete_shape(spec: ArraySpec, dims: dict) -> tuple:
     return tuple(dims[d] if isinstance(d, str) else d for d in spec.shape)
-
-
-def array_layout(spec: ArraySpec, num_frames: int, dims: dict) -> dict:
-    """Keyword arguments for `zarr.create_array` (shape, dtype, chunking, codecs) of one frame array."""
-    from zarr.codecs import Crc32cCodec
-
-    per_frame = concrete_shape(spec, {**dims, "F": 1})
-    frames_per_file = max(1, min(FRAMES_PER_FILE, num_frames))
-    return {"shape": (num_frames, *per_frame[1:]), "dtype": spec.dtype, "chunks": per_frame,
-            "shards": (frames_per_file, *per_frame[1:]), "compressors": [Crc32cCodec()], "fill_value": 0,
-            "config": {"write_empty_chunks": True}}

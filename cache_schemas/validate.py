@@ -1,4 +1,4 @@
-"""Validation of a version-1 cache: the manifest, the tables, and every shard.
+"""Validation of a cache: the manifest, the tables, and every shard.
 
 Zarr reads absent chunks as fill values, so a shard counts as complete only when its `complete` attribute is set
 and every data file it recorded at completion is present with its recorded size. `deep=True` also reads every
@@ -6,15 +6,19 @@ chunk, which verifies each chunk's crc32c."""
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
-from cache_schemas import v1
+from cache_schemas import v1, v2
+from common.errors import UserError
 
 
-class CacheError(RuntimeError):
+class CacheError(UserError, RuntimeError):
     """A cache this code does not understand, or one that is incomplete or damaged."""
 
 
@@ -33,12 +37,16 @@ def check_manifest(manifest: dict, where: Path) -> None:
     if manifest.get("schema") != v1.SCHEMA_NAME:
         raise CacheError(f"{where}: not a WorldDiT cache (schema {manifest.get('schema')!r})")
     version = manifest.get("schema_version")
-    if version != v1.SCHEMA_VERSION:
-        raise CacheError(f"{where}: cache schema version {version}, this code reads version {v1.SCHEMA_VERSION}; "
-                         f"rebuild the cache with this version's `worlddit cache`, or use a matching release")
+    if version != v2.SCHEMA_VERSION:
+        raise CacheError(f"{where}: cache schema version {version}, this code reads version {v2.SCHEMA_VERSION}; "
+                         f"rebuild the cache with this version's `worlddit cache` (a new --out, or --overwrite), "
+                         f"or use a matching release")
     missing = [k for k in v1.MANIFEST_KEYS if k not in manifest]
     if missing:
         raise CacheError(f"{where}: manifest lacks {missing}")
+    if manifest["build"].get("token_dtype") not in v2.TOKEN_DTYPES:
+        raise CacheError(f"{where}: build.token_dtype {manifest['build'].get('token_dtype')!r}, expected one of "
+                         f"{v2.TOKEN_DTYPES}")
 
 
 def check_table(columns: dict[str, np.ndarray], spec: dict[str, str], where: str) -> None:
@@ -51,15 +59,31 @@ def check_table(columns: dict[str, np.ndarray], spec: dict[str, str], where: str
             raise CacheError(f"{where}: column {name!r} has dtype {columns[name].dtype}, expected {kind}")
 
 
-def check_shard(group, shard_dir: Path, num_frames: int, dims: dict, deep: bool = False) -> list[str]:
-    """Problems found in one shard (an empty list means valid)."""
+@contextlib.contextmanager
+def _quiet_asyncio():
+    """zarr reads a block's chunks as concurrent tasks; when one fails its crc32c, the others are dropped and
+    asyncio logs each as 'Task was destroyed but it is pending': noise after the one problem that matters."""
+    logger = logging.getLogger("asyncio")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    except Exception:
+        gc.collect()  # the dropped tasks are collected (and would log) here, still inside the quiet block
+        raise
+    finally:
+        logger.setLevel(level)
+
+
+def check_shard(group, shard_dir: Path, num_frames: int, specs, dims: dict, deep: bool = False) -> list[str]:
+    """Problems found in one shard, whose frame arrays should be `specs` (an empty list means valid)."""
     attrs = dict(group.attrs)
     if attrs.get("complete") is not True:
         return [f"{shard_dir.name}: not marked complete"]
     problems = []
     if attrs.get("num_frames") != num_frames:
         problems.append(f"{shard_dir.name}: {attrs.get('num_frames')} frames, episodes table says {num_frames}")
-    for spec in v1.FRAME_ARRAYS:
+    for spec in specs:
         want = v1.concrete_shape(spec, {**dims, "F": num_frames})
         try:
             arr = group[spec.name]
@@ -72,7 +96,8 @@ def check_shard(group, shard_dir: Path, num_frames: int, dims: dict, deep: bool 
         if deep:
             try:
                 for start in range(0, num_frames, v1.FRAMES_PER_FILE):
-                    block = arr[start:start + v1.FRAMES_PER_FILE]
+                    with _quiet_asyncio():
+                        block = arr[start:start + v1.FRAMES_PER_FILE]
                     if not np.isfinite(block).all():
                         problems.append(f"{shard_dir.name}/{spec.name}: non-finite values near frame {start}")
                         break

@@ -12,12 +12,19 @@ from pathlib import Path
 
 import numpy as np
 
-from cache_schemas import v1
+from cache_schemas import v1, v2
 from cache_schemas.reader import open_cache
+from cache_schemas.validate import CacheError
+from common.devices import resolve_device
+from common.distributed import Dist
+from common.errors import UserError
+from common.files import atomic_write, atomic_write_text, sha256_file
+from common.records import describe_differences
 from pipeline import encoders as enc
 from pipeline.plan import EpisodePlan, plan_cache
 from pipeline.preprocess import preprocessing_constants
 from pipeline.shard_writer import shard_is_complete, write_shard
+from pipeline.sources import source_of
 from pipeline.windows import window_constants, window_starts
 
 
@@ -39,37 +46,61 @@ class CacheConfig:
     workers: int = 1
     overwrite: bool = False
     drop_noops: bool = False
+    source: str = "auto"  # pipeline.sources.SOURCE_KINDS: what raw_dir holds; auto detects it from the contents
+    camera_keys: tuple[str, str] | None = None  # a LeRobot dataset's (primary, wrist) features; None: detected
+    token_dtype: str = v2.TOKEN_DTYPE_DEFAULT  # image tokens stored as float16, or int8 with scales (v2.py)
+    force: bool = False                        # build even when the disk's free space is below the projection
+    repair: bool = False                       # verify every chunk of a finished cache, rebuild damaged shards
 
 
-class CacheConfigMismatch(RuntimeError):
-    pass
+# Room beyond the projected frame bytes: tables, text embeddings, metadata and the filesystem's own overhead.
+DISK_MARGIN_FRACTION = 0.05
+DISK_MARGIN_BYTES = 64 << 20
 
 
-def _sha256_file(path: Path) -> str:
-    with open(path, "rb") as f:
-        return "sha256:" + hashlib.file_digest(f, "sha256").hexdigest()
+class DiskSpaceError(UserError, RuntimeError):
+    """The cache's disk has less free space than the build is projected to need."""
+
+
+class CacheConfigMismatch(UserError, RuntimeError):
+    """An output folder that holds another build, or no cache at all."""
 
 
 def _log(msg: str) -> None:
     print(f"[cache] {msg}", flush=True)
 
 
-def _build_record(cfg: CacheConfig, tasks, image_identity: dict, text_identity: dict, dtype: str) -> dict:
+def _build_record(cfg: CacheConfig, source, image_identity: dict, text_identity: dict, dtype: str) -> dict:
     """Everything the cache's bytes depend on; a re-run must match it to continue a build."""
     return {
         "suite": cfg.suite,
         "encoders": {"image": image_identity, "text": text_identity, "compute_dtype": dtype},
         "preprocessing": preprocessing_constants(),
         "windows": window_constants(),
-        "sources": [{"file": t.path.name, "checksum": _sha256_file(t.path), "task_index": i,
-                     "task_name": t.task_name, "num_demos": len(t.demo_keys)} for i, t in enumerate(tasks)],
+        "source": {**source.describe(), "tasks": _task_records(source)},
+        "sources": [{"file": p.relative_to(source.root).as_posix(), "checksum": sha256_file(p)} for p in source.files()],
         "options": {"episodes_per_shard": cfg.episodes_per_shard, "max_episodes": cfg.max_episodes,
-                    "val_fraction": cfg.val_fraction, "drop_noops": cfg.drop_noops},
+                    "val_fraction": cfg.val_fraction, "drop_noops": cfg.drop_noops,
+                    "token_dtype": cfg.token_dtype},
     }
 
 
+def _task_records(source) -> list[dict]:
+    """Per task: its LIBERO name, where its instruction came from, and how many episodes the source has."""
+    counts = np.bincount([ep.task_index for ep in source.episodes()], minlength=len(source.tasks))
+    return [{"task_index": i, "task_name": t.name, "instruction_from": t.instruction_from,
+             "num_episodes": int(n)} for i, (t, n) in enumerate(zip(source.tasks, counts))]
+
+
+def _source_line(cfg: CacheConfig, source: dict) -> str:
+    skipped = source.get("skipped_episodes")
+    return (f"source: {source['format']} {source['version']} in {cfg.raw_dir}" +
+            (f"; skipped {skipped} episodes whose instruction is no {cfg.suite} task" if skipped else ""))
+
+
 def _dist() -> tuple[int, int]:
-    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    d = Dist.from_env()
+    return d.rank, d.world
 
 
 def _barrier() -> None:
@@ -84,17 +115,22 @@ def _barrier() -> None:
 def build_cache(cfg: CacheConfig) -> Path:
     rank, world = _dist()
     out = Path(cfg.out)
-    tasks, episodes = plan_cache(cfg.raw_dir, cfg.episodes_per_shard, cfg.max_episodes, cfg.drop_noops,
-                                 cfg.val_fraction)
-    device = enc.resolve_device(cfg.device)
+    source = source_of(cfg)
+    tasks = source.tasks
+    episodes = plan_cache(source, cfg.episodes_per_shard, cfg.max_episodes, cfg.drop_noops, cfg.val_fraction)
+    device = resolve_device(cfg.device)
     dtype = enc.resolve_dtype(cfg.dtype, device)
     image = enc.load_image_encoder(cfg.image_encoder, cfg.image_weights, cfg.random_weights, device, dtype)
     text = enc.load_text_encoder(cfg.text_encoder, cfg.random_weights, device)
-    record = _build_record(cfg, tasks, image.identity, text.identity, str(dtype).removeprefix("torch."))
+    record = _build_record(cfg, source, image.identity, text.identity, str(dtype).removeprefix("torch."))
+    _check_disk(out, record, episodes, cfg.force, log=rank == 0)
     if rank == 0:
         _claim(out, record, cfg.overwrite)
     _barrier()
     _claim(out, record, overwrite=False)  # every rank checks what rank 0 wrote
+    if cfg.repair and rank == 0:
+        _remove_damaged_shards(out)
+    _barrier()
 
     shards: dict[int, list[EpisodePlan]] = {}
     for ep in episodes:
@@ -103,53 +139,114 @@ def build_cache(cfg: CacheConfig) -> Path:
     if rank == 0:
         _log(f"{cfg.suite}: {len(tasks)} tasks, {len(episodes)} episodes, {sum(e.length for e in episodes)} "
              f"frames in {len(shards)} shards ({len(shards) - len(todo)} already complete)")
+        _log(_source_line(cfg, record["source"]))
         _log(f"image encoder {image.identity['name']} ({image.identity['source']}), text encoder "
              f"{text.identity['name']} ({text.identity['source']}), {device} {record['encoders']['compute_dtype']}")
         if "random" in (image.identity["source"], text.identity["source"]):
             _log("RANDOM encoder weights, as asked: for tests and smoke runs only, recorded in the manifest")
+        _log_split(episodes, cfg.val_fraction)
     mine = todo[rank::world]
     (out / v1.SHARDS).mkdir(parents=True, exist_ok=True)
     from pipeline.shard_runner import run_shards
 
-    run_shards(cfg, out, {s: shards[s] for s in mine}, image, record, show_progress=rank == 0)
+    run_shards(cfg, out, source, {s: shards[s] for s in mine}, image, record, show_progress=rank == 0)
     _barrier()
     if rank == 0:
         _finalize(cfg, out, tasks, episodes, text, record)
     return out
 
 
+def _remove_damaged_shards(out: Path) -> None:
+    """--repair: check every chunk's crc32c of a finished cache, as `worlddit inspect` does, and remove the
+    shards with a problem (only those: they are this build's own), so that this run writes them again."""
+    from common.progress import progress
+
+    if not (out / v1.MANIFEST).is_file():
+        raise CacheConfigMismatch(f"--repair: {out} holds no finished cache; run the same command without "
+                                  f"--repair to complete the build")
+    try:
+        cache = open_cache(out)
+    except CacheError as e:  # missing or unfinished shards: this build writes those again anyway
+        _log(f"repair: {str(e).splitlines()[0]} (rewritten by this build; --repair again to verify the rest)")
+        return
+    problems = cache.check_shards(deep=True, progress=lambda xs: progress(xs, desc="verifying", unit="shard"))
+    damaged = sorted({p.split("/")[0].split(":")[0] for p in problems})
+    for name in damaged:
+        shutil.rmtree(out / v1.SHARDS / name)
+    _log(f"repair: {len(damaged)} damaged shard(s) removed to be rebuilt: {', '.join(damaged)}" if damaged
+         else "repair: every shard verified, nothing to rebuild")
+
+
+def _log_split(episodes: list[EpisodePlan], val_fraction: float) -> None:
+    """The split's sizes, and a warning when one side is empty (training then logs no validation loss)."""
+    val = sum(ep.split == "val" for ep in episodes)
+    _log(f"split: {len(episodes) - val} train, {val} val episodes (--val-fraction {val_fraction:g})")
+    if val == 0 and val_fraction > 0:
+        _log(f"WARNING: the val split is empty ({len(episodes)} episodes at --val-fraction {val_fraction:g}); "
+             f"training will log no validation loss: raise --val-fraction for one")
+    if val == len(episodes):
+        _log("WARNING: every episode is in the val split: the train split is empty; lower --val-fraction")
+
+
+def _human(n: float) -> str:
+    return f"{n / 1e9:.2f} GB" if n >= 1e8 else f"{n / 1e6:.1f} MB"
+
+
+def _check_disk(out: Path, record: dict, episodes: list[EpisodePlan], force: bool, log: bool) -> None:
+    """Print the projected size of the frames still to write (frames x bytes per frame of the format, before
+    the RGB targets' compression: an upper bound) and refuse, before anything is written, when the disk
+    holding `out` has less free space than that plus a margin (unless `force`)."""
+    token_dtype = record["options"]["token_dtype"]
+    per_frame = v2.bytes_per_frame(token_dtype, v2.dims(v1.dims_from_manifest(record)))
+    todo = sum(ep.length for ep in episodes if not shard_is_complete(out / v1.SHARDS / v1.shard_name(ep.shard)))
+    need = todo * per_frame
+    where = next(p for p in (out, *out.absolute().parents) if p.exists())
+    free = shutil.disk_usage(where).free
+    if log:
+        _log(f"projected size {_human(need)}: {todo} frames still to write x {per_frame} bytes per frame "
+             f"(tokens {token_dtype}; at most, RGB targets compress); {_human(free)} free on {where}")
+    margin = DISK_MARGIN_FRACTION * need + DISK_MARGIN_BYTES
+    if free < need + margin and not force:
+        raise DiskSpaceError(f"{where} has {_human(free)} free, the cache needs up to {_human(need)} plus a "
+                             f"{_human(margin)} margin: free space, choose another --out (or --token-dtype int8), "
+                             f"or pass --force to try anyway")
+
+
+def _cache_entries(out: Path) -> list[Path]:
+    """The entries of `out` that a build writes (its files, tables, shards and temporary names)."""
+    ours = {v1.MANIFEST, v1.BUILD_CONFIG, v1.EPISODES, v1.WINDOWS, v1.TASKS, v1.TEXT, v1.SHARDS}
+    return [p for p in out.iterdir() if p.name in ours or (p.name.startswith(".") and ".tmp-" in p.name)]
+
+
 def _claim(out: Path, record: dict, overwrite: bool) -> None:
-    """Start a build, continue the same one, or refuse a different one (unless overwrite)."""
+    """Start a build, continue the same one, or refuse a different one. `overwrite` replaces a cache with
+    another configuration, removing only what a build writes: a folder without a build record is not a cache
+    and is never touched, and files of the user's inside a cache are left where they are."""
     path = out / v1.BUILD_CONFIG
+    if out.exists() and not out.is_dir():
+        raise CacheConfigMismatch(f"--out {out} is a file, not a directory")
     if path.is_file():
         existing = json.loads(path.read_text())
         if existing == record:
             return
         if not overwrite:
-            diff = sorted(k for k in set(record) | set(existing) if record.get(k) != existing.get(k))
-            raise CacheConfigMismatch(f"{out} holds a cache built with another configuration (differs in: "
-                                      f"{', '.join(diff)}); use another --out, or --overwrite to replace it")
-    if out.exists() and any(out.iterdir()):
-        if not path.is_file() and not overwrite:
-            raise CacheConfigMismatch(f"{out} exists and is not a WorldDiT cache; refusing to write into it")
-        shutil.rmtree(out)
+            raise CacheConfigMismatch(f"{out} holds a cache built with another configuration "
+                                      f"({describe_differences(existing, record)}); use another --out, or "
+                                      f"--overwrite to replace it")
+        for entry in _cache_entries(out):
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    elif out.exists() and any(out.iterdir()):
+        raise CacheConfigMismatch(f"--out {out} is not empty and holds no WorldDiT cache ({v1.BUILD_CONFIG} "
+                                  f"missing); refusing to write into it or delete it: choose an empty or new folder")
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, json.dumps(record, indent=1, sort_keys=True))
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True))
 
 
 def _write_parquet(path: Path, columns: dict) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(pa.table(columns), tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: pq.write_table(pa.table(columns), tmp))
 
 
 def _finalize(cfg: CacheConfig, out: Path, tasks, episodes: list[EpisodePlan], text, record: dict) -> None:
@@ -164,9 +261,11 @@ def _finalize(cfg: CacheConfig, out: Path, tasks, episodes: list[EpisodePlan], t
         "offset": np.array([ep.offset for ep in episodes], np.int64),
         "length": np.array([ep.length for ep in episodes], np.int64),
         "task_index": np.array([ep.task_index for ep in episodes], np.int64),
-        "source_file": [ep.source.name for ep in episodes],
-        "demo_key": [ep.demo_key for ep in episodes],
+        "source_file": [ep.ref.file for ep in episodes],
+        "demo_key": [ep.ref.key for ep in episodes],
         "split": [ep.split for ep in episodes],
+        "task_name": [tasks[ep.task_index].name for ep in episodes],
+        "origin": [json.dumps(ep.origin, sort_keys=True) for ep in episodes],
     }
     starts = [(ep, window_starts(ep.length)) for ep in episodes]
     w_ep = np.concatenate([np.full(len(s), ep.episode_index, np.int64) for ep, s in starts])
@@ -192,11 +291,13 @@ def _finalize(cfg: CacheConfig, out: Path, tasks, episodes: list[EpisodePlan], t
               "windows": len(w_ep), "shards": int(e["shard"].max()) + 1,
               "train_episodes": e["split"].count("train"), "val_episodes": e["split"].count("val"),
               "train_windows": w["split"].count("train"), "val_windows": w["split"].count("val")}
-    manifest = {"schema": v1.SCHEMA_NAME, "schema_version": v1.SCHEMA_VERSION, "suite": cfg.suite,
+    arrays = {s.name: [list(s.shape), s.dtype, s.codec] for s in v2.frame_arrays(record["options"]["token_dtype"])}
+    manifest = {"schema": v1.SCHEMA_NAME, "schema_version": v2.SCHEMA_VERSION, "suite": cfg.suite,
                 "encoders": record["encoders"], "preprocessing": record["preprocessing"],
-                "windows": record["windows"], "sources": record["sources"], "counts": counts, "stats": stats,
-                "build": {**record["options"], "arrays": {s.name: [list(s.shape), s.dtype] for s in v1.FRAME_ARRAYS}}}
-    _atomic_write(out / v1.MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))  # last: the commit
+                "windows": record["windows"], "source": record["source"], "sources": record["sources"],
+                "counts": counts, "stats": stats,
+                "build": {**record["options"], "arrays": arrays}}
+    atomic_write_text(out / v1.MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))  # last: the commit
     cache = open_cache(out)  # the reader's own check, before we call it done
     _log(f"done: {out} ({counts['episodes']} episodes, {counts['frames']} frames, {counts['windows']} windows, "
          f"{len(cache.instructions)} tasks)")

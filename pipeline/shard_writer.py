@@ -6,10 +6,16 @@ its data files, then is renamed into place. A crash therefore never leaves a sha
 
 Reading + preprocessing run in threads ahead of the encoder, writes run behind it, and encoder batches span
 episode boundaries. Batches are formed from the shard's own frames only, so a shard's bytes do not depend on
-which worker wrote it or on what was written before (a resumed build equals an uninterrupted one)."""
+which worker wrote it or on what was written before (a resumed build equals an uninterrupted one).
+
+A disk that fills (ENOSPC) ends the shard with `DiskFullError`: its temporary directory is removed (it could
+never become valid, and its bytes are what the disk lacks), complete shards stay, and the same command
+resumes once space is freed."""
 
 from __future__ import annotations
 
+import errno
+import json
 import os
 import shutil
 from collections import deque
@@ -20,15 +26,20 @@ from typing import Callable, Iterator
 import numpy as np
 import torch
 
-from cache_schemas import v1
+from cache_schemas import v1, v2
 from cache_schemas.validate import data_files
+from common.errors import UserError
 from pipeline.encoders import ImageEncoder
-from pipeline.libero_hdf5 import LiberoFile
 from pipeline.plan import EpisodePlan
-from pipeline.preprocess import preprocess_frames, rgb_targets
+from pipeline.preprocess import CLIP_MEAN, CLIP_STD, TARGET_PATCH_INDICES, patchify, preprocess_frames
+from pipeline.sources import Source
 
 LOW_DIM = {"state/ee": "ee_states", "state/gripper": "gripper_states", "state/joint": "joint_states",
            "action": "actions"}
+
+
+class DiskFullError(UserError, RuntimeError):
+    """The cache's disk filled up during a build."""
 
 
 def shard_is_complete(path: Path) -> bool:
@@ -40,24 +51,23 @@ def shard_is_complete(path: Path) -> bool:
         return False
 
 
-def _segments(episodes: list[EpisodePlan], files: dict[Path, LiberoFile], batch_size: int, low_dim: dict):
+def _segments(episodes: list[EpisodePlan], source: Source, batch_size: int, low_dim: dict):
     """Yields encoder batches as lists of (convention, primary uint8, wrist uint8) pieces, across episodes.
     Low-dimensional arrays are collected into `low_dim` on the way."""
     batch, size = [], 0
     for ep in episodes:
-        f = files[ep.source]
-        demo = f.load(ep.demo_key)
+        demo, convention = source.load(ep.ref), source.image_convention(ep.ref)
         if ep.keep is not None:
             demo = demo.select(ep.keep)
         if len(demo) != ep.length:
-            raise ValueError(f"{f.path}: data/{ep.demo_key}: {len(demo)} steps, planned {ep.length}")
+            raise ValueError(f"{source.root}: {ep.ref.file} {ep.ref.key}: {len(demo)} steps, planned {ep.length}")
         for name, key in LOW_DIM.items():
             low_dim[name].append(getattr(demo, key))
         start = 0
         while start < len(demo):
             take = min(batch_size - size, len(demo) - start)
             sl = slice(start, start + take)
-            batch.append((f.image_convention, demo.agentview_rgb[sl], demo.eye_in_hand_rgb[sl]))
+            batch.append((convention, demo.agentview_rgb[sl], demo.eye_in_hand_rgb[sl]))
             size, start = size + take, start + take
             if size == batch_size:
                 yield batch
@@ -66,12 +76,35 @@ def _segments(episodes: list[EpisodePlan], files: dict[Path, LiberoFile], batch_
         yield batch
 
 
+def target_pixels(images: torch.Tensor) -> np.ndarray:
+    """(N, 3, 224, 224) preprocessed images -> (N, 64, 768) uint8: the kept patches of the resized uint8 frame.
+    The image normalization is undone and rounded, which recovers those bytes exactly (float32 keeps the error
+    below 1e-4 of a level), so the one preprocessing function stays the only place that resizes."""
+    patches = patchify(images)[:, list(TARGET_PATCH_INDICES)].unflatten(-1, (-1, 3))
+    pixels = (patches * torch.tensor(CLIP_STD) + torch.tensor(CLIP_MEAN)) * 255
+    return torch.round(pixels).clamp_(0, 255).to(torch.uint8).flatten(-2).numpy()
+
+
 def _prepare(batch) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """Pieces -> encoder input (2b images: primary then wrist) and both cameras' RGB targets (fp16)."""
+    """Pieces -> encoder input (2b images: primary then wrist) and both cameras' RGB-target pixels (uint8)."""
     primary = torch.cat([preprocess_frames(p, conv) for conv, p, _ in batch])
     wrist = torch.cat([preprocess_frames(w, conv) for conv, _, w in batch])
-    targets = [rgb_targets(x).to(torch.float16).numpy() for x in (primary, wrist)]
-    return torch.cat([primary, wrist]), targets[0], targets[1]
+    return torch.cat([primary, wrist]), target_pixels(primary), target_pixels(wrist)
+
+
+def _stored_tokens(tokens: torch.Tensor, token_dtype: str) -> dict[str, np.ndarray]:
+    """Encoder output (2b, T, D), primary then wrist -> the token arrays (and int8 scales) of both cameras, as
+    numpy; cast or quantized on the encoder's device, so less crosses to the host."""
+    b = len(tokens) // 2
+    out = {}
+    for camera, x in zip(v1.CAMERAS, (tokens[:b], tokens[b:])):
+        name = f"image_tokens/{camera}"
+        if token_dtype == "int8":
+            q, scales = v2.quantize_tokens(x)
+            out[name], out[v2.scales_name(name)] = q.cpu().numpy(), scales.cpu().numpy()
+        else:
+            out[name] = x.to(torch.float16).cpu().numpy()
+    return out
 
 
 def _prefetch(fn: Callable, items: Iterator, pool: ThreadPoolExecutor, depth: int) -> Iterator:
@@ -84,23 +117,41 @@ def _prefetch(fn: Callable, items: Iterator, pool: ThreadPoolExecutor, depth: in
         yield pending.popleft().result()
 
 
-def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], files: dict[Path, LiberoFile],
+def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], source: Source,
                 encoder: ImageEncoder, batch_size: int, dims: dict, on_frames: Callable[[int], None] = lambda n: None,
                 prep_threads: int = 2) -> None:
-    import zarr
-
+    """Write shard `shard` in the format the build record (written first, read by every worker) names."""
     shards_dir = Path(root) / v1.SHARDS
     final = shards_dir / v1.shard_name(shard)
     for stale in shards_dir.glob(f".{final.name}.tmp-*"):  # left by a killed run; shards are never shared
         shutil.rmtree(stale, ignore_errors=True)
     tmp = shards_dir / f".{final.name}.tmp-{os.getpid()}"
+    token_dtype = json.loads((Path(root) / v1.BUILD_CONFIG).read_text())["options"]["token_dtype"]
+    try:
+        _write(tmp, episodes, source, encoder, batch_size, v2.dims(dims), token_dtype, on_frames, prep_threads)
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DiskFullError(f"{root}: the disk is full (writing shard {final.name}); complete shards are kept: "
+                            f"free space and run the same command again to resume") from None
+    if final.exists():
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+
+
+def _write(tmp: Path, episodes: list[EpisodePlan], source: Source, encoder: ImageEncoder,
+           batch_size: int, dims: dict, token_dtype: str, on_frames: Callable[[int], None], prep_threads: int) -> None:
+    """The shard's arrays under `tmp`, marked complete last."""
+    import zarr
+
     num_frames = sum(ep.length for ep in episodes)
     group = zarr.open_group(tmp, mode="w")
-    arrays = {s.name: group.create_array(s.name, **v1.array_layout(s, num_frames, dims)) for s in v1.FRAME_ARRAYS}
+    specs = v2.frame_arrays(token_dtype)
+    arrays = {s.name: group.create_array(s.name, **v2.array_layout(s, num_frames, dims)) for s in specs}
 
     block = v1.FRAMES_PER_FILE
-    buffers = {name: [] for name in ("image_tokens/primary", "image_tokens/wrist",
-                                     "rgb_target/primary", "rgb_target/wrist")}
+    buffers = {s.name: [] for s in specs if s.name not in LOW_DIM}
     low_dim = {name: [] for name in LOW_DIM}
     written, buffered = 0, 0
     def write_block(start: int, count: int, chunk: dict[str, np.ndarray]) -> None:
@@ -120,12 +171,11 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], files: dict
             last_write = write_pool.submit(write_block, written, upto, chunk)
             written, buffered = written + upto, buffered - upto
 
-        batches = _segments(episodes, files, batch_size, low_dim)
+        batches = _segments(episodes, source, batch_size, low_dim)
         for images, target_p, target_w in _prefetch(_prepare, batches, prep_pool, depth=prep_threads + 1):
-            tokens = encoder.encode(images).to(torch.float16).cpu().numpy()
+            stored = _stored_tokens(encoder.encode(images), token_dtype)
             b = len(target_p)
-            for name, x in (("image_tokens/primary", tokens[:b]), ("image_tokens/wrist", tokens[b:]),
-                            ("rgb_target/primary", target_p), ("rgb_target/wrist", target_w)):
+            for name, x in (*stored.items(), ("rgb_target/primary", target_p), ("rgb_target/wrist", target_w)):
                 buffers[name].append(x)
             buffered += b
             on_frames(b)
@@ -138,6 +188,3 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], files: dict
         arrays[name][:] = np.concatenate(parts).astype(np.float32)
     group.attrs.update({"num_frames": num_frames, "episodes": [ep.episode_index for ep in episodes]})
     group.attrs.update({"files": data_files(tmp), "complete": True})  # last: the shard's commit record
-    if final.exists():
-        shutil.rmtree(final)
-    os.rename(tmp, final)

@@ -16,7 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 from cache_schemas import CacheError, open_cache
-from cache_schemas import v1
+from cache_schemas import v1, v2
 from cli import app
 from conftest import cache_args
 from pipeline.synthetic import make_raw_suite, synthetic_demo, write_task
@@ -94,7 +94,7 @@ def test_rgb_targets_match_independent_computation(built, raw_suite):
 def test_manifest_records_everything(built, raw_suite, tiny_encoders):
     cache = open_cache(built)
     m = cache.manifest
-    assert m["schema_version"] == v1.SCHEMA_VERSION and m["suite"] == "libero_test"
+    assert m["schema_version"] == v2.SCHEMA_VERSION and m["suite"] == "custom"
     assert m["encoders"]["image"]["source"] == "file" and m["encoders"]["image"]["token_dim"] == 64
     assert m["encoders"]["text"]["dim"] == 32 and m["encoders"]["compute_dtype"] == "float32"
     assert m["preprocessing"]["rgb_target"]["patch_indices"] == list(TARGET_PATCH_INDICES)
@@ -151,11 +151,11 @@ def test_reader_refuses_other_version_and_missing_files(built, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(built, copy)
     manifest = json.loads((copy / v1.MANIFEST).read_text())
-    manifest["schema_version"] = 2
+    manifest["schema_version"] = 1  # version 1 caches are refused: rebuild them (docs/CACHE_SCALE.md)
     (copy / v1.MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(CacheError, match="schema version 2, this code reads version 1"):
+    with pytest.raises(CacheError, match="schema version 1, this code reads version 2; rebuild the cache"):
         open_cache(copy)
-    manifest["schema_version"] = 1
+    manifest["schema_version"] = 2
     (copy / v1.MANIFEST).write_text(json.dumps(manifest))
     chunk = next((copy / "shards" / "00001.zarr" / "image_tokens" / "wrist").rglob("c/*/*/*"))
     chunk.unlink()  # Zarr would silently read zeros here
@@ -324,7 +324,7 @@ def test_shard_reader_keeps_few_files_open(raw_suite, tiny_encoders, tmp_path, m
     files = shard_reader.OpenFiles(limit=3)
     monkeypatch.setattr(shard_reader, "OPEN_FILES", files)
     cache = open_cache(tmp_path / "c")
-    arrays = [cache.array(0, name) for name in v1.FRAME_ARRAY_NAMES]
+    arrays = [cache.array(0, name) for name in cache.specs]
     n = arrays[0].shape[0]
     first = [a[0:n] for a in arrays]  # every file of every array, 7 x ceil(n / 4) of them
     assert n > 8 and len(files) == 3
@@ -353,7 +353,7 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
     out = tmp_path / "c"
     assert build(raw_suite, out, tiny_encoders, "--episodes-per-shard", "14").exit_code == 0
     cache = open_cache(out)
-    for name in v1.FRAME_ARRAY_NAMES:
+    for name in cache.specs:
         path = cache.shard_dir(0) / name
         fast, slow = open_frame_array(path), zarr.open_array(path, mode="r")
         assert isinstance(cache.array(0, name), FrameArray) and fast.shape == slow.shape

@@ -216,7 +216,7 @@ def test_loss_falls_and_the_run_is_written(cache_dir, tmp_path):
     assert ckpt.resolve().name == "step_00000050"
     meta = json.loads((ckpt / "config.json").read_text())
     manifest = json.loads((cache_dir / "manifest.json").read_text())
-    assert meta["encoders"] == manifest["encoders"] and meta["cache"]["schema_version"] == 1
+    assert meta["encoders"] == manifest["encoders"] and meta["cache"]["schema_version"] == 2
     assert meta["stats"]["action"]["mean"] == manifest["stats"]["action"]["mean"]
     state = load_train_state(ckpt)
     assert state["step"] == 50 and state["optimizer"]["state"]
@@ -331,16 +331,16 @@ def test_init_fine_tunes_and_refuses_other_encoders_or_schema(cache_dir, tmp_pat
     (bad / "config.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="other frozen encoders.*image.checksum"):
         Trainer(tiny(cache_dir, tmp_path / "t1", init=bad))
-    meta["cache"]["schema_version"] = 2
+    meta["cache"]["schema_version"] = 1  # trained on a version-1 cache
     (bad / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="schema version 2"):
+    with pytest.raises(CheckpointError, match="schema version 1"):
         Trainer(tiny(cache_dir, tmp_path / "t2", init=bad))
 
 
 def test_caches_of_another_schema_or_encoder_are_refused(cache_dir, tmp_path):
-    v2 = edited_copy(cache_dir, tmp_path / "v2", lambda m: m.update(schema_version=2))
-    with pytest.raises(CacheError, match="schema version 2"):
-        train(tiny(v2, tmp_path / "r1"))
+    old = edited_copy(cache_dir, tmp_path / "v1", lambda m: m.update(schema_version=1))
+    with pytest.raises(CacheError, match="schema version 1, this code reads version 2; rebuild"):
+        train(tiny(old, tmp_path / "r1"))
     def other_encoder(m):
         m["encoders"]["text"]["checksum"] = "sha256:ffff"
     other = edited_copy(cache_dir, tmp_path / "other", other_encoder)

@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from cache_schemas import Cache, CacheError, open_cache, v1
+from cache_schemas import Cache, CacheError, open_cache, v2
 
 NORMALIZED_STATS = ("action", "state_ee", "state_gripper", "state_joint")
 # Small arrays: a Zarr read costs ~1-2 ms whatever its size, so window mode reads them once per episode and
@@ -26,12 +26,32 @@ LOW_DIM = ("state/ee", "state/gripper", "action")
 
 @dataclass(frozen=True)
 class Geometry:
+    """Which frames a window reads. pad_start adds the C - 1 windows per episode whose context begins before
+    the episode, its missing frames read as the episode's first: the contexts the evaluator builds at an
+    episode's first steps ([f0, f0, f0] at step 0), with actions a_0 .. and the RGB target still at i + H.
+    The episode's end is not padded: every action chunk and RGB target is a recorded one."""
     context_steps: int = 3
     horizon: int = 7
+    pad_start: bool = False
 
     @property
     def span(self) -> int:
         return self.context_steps + self.horizon
+
+    @property
+    def first_start(self) -> int:
+        """The start u of an episode's first window: 1 - C when start-padded (its current step i = 0)."""
+        return 1 - self.context_steps if self.pad_start else 0
+
+    def clamp(self, first: int, n: int) -> tuple[int, int, int]:
+        """Frames first .. first + n - 1 of an episode as (lo, hi, pad): read frames [lo, hi) into the last
+        n - pad of the n slots, and repeat frame lo in the first pad (`repeat_first`), the frames before 0."""
+        pad = min(n, max(0, -first))
+        return first + pad, first + n, pad
+
+    def buffer_start(self, offset: int) -> int:
+        """The first frame `read_episode` keeps of an array read at `offset` (Geometry.reads())."""
+        return max(0, self.first_start + offset)
 
     def reads(self) -> list[tuple[str, str, int, int]]:
         """(cache array, batch key, first frame relative to the window start u, number of frames)."""
@@ -46,7 +66,12 @@ class Geometry:
         return {a: (first + o, stop - 1 + o + n) for a, _, o, n in self.reads()}
 
     def starts(self, length: int) -> np.ndarray:
-        return np.arange(max(0, length - self.span + 1), dtype=np.int64)
+        return np.arange(self.first_start, max(self.first_start, length - self.span + 1), dtype=np.int64)
+
+
+def repeat_first(slot: np.ndarray, pad: int) -> None:
+    """The frames of a start-padded window before its episode: copies of the first frame read (Geometry.clamp)."""
+    slot[:pad] = slot[pad]
 
 
 def encoder_key(encoders: dict) -> dict:
@@ -67,6 +92,9 @@ def open_caches(paths: Sequence[Path]) -> list[Cache]:
         if encoder_key(c.encoders) != first:
             raise CacheError(f"{c.root} was built with other frozen encoders than {caches[0].root} "
                              f"({encoder_key(c.encoders)} vs {first}); caches trained together must share them")
+        if c.token_dtype != caches[0].token_dtype:  # one batch holds windows of every cache
+            raise CacheError(f"{c.root} stores {c.token_dtype} image tokens, {caches[0].root} {caches[0].token_dtype}; "
+                             f"caches trained together must store them alike (rebuild one with --token-dtype)")
     return caches
 
 
@@ -126,10 +154,18 @@ class HostMemory:
 
 class WindowIndex:
     """Every full window of every episode of every cache, with its split, as flat numpy columns.
-    An episode is identified by its row `ep` in this index (cache + episode_index)."""
+    An episode is identified by its row `ep` in this index (cache + episode_index).
+
+    Windows are read as stored (`reads`: the geometry's arrays, plus the scales of int8 tokens) and become
+    batch-contract values in `decode`, on whatever device the batch is: the training device."""
 
     def __init__(self, caches: Sequence[Cache], geometry: Geometry):
         self.caches, self.geometry = list(caches), geometry
+        self.scaled = [a for a, *_ in geometry.reads() if a.startswith("image_tokens/")
+                       and self.caches[0].token_dtype == "int8"]
+        self.reads = [*geometry.reads(), *((v2.scales_name(a), f"{key}_scales", o, n)
+                                           for a, key, o, n in geometry.reads() if a in self.scaled)]
+        self.preprocessing = self.caches[0].manifest["preprocessing"]
         cols = {k: [] for k in ("cache", "episode_index", "length", "task_index", "split")}
         for ci, c in enumerate(self.caches):
             e = c.episodes
@@ -153,10 +189,25 @@ class WindowIndex:
     def episodes_of(self, split: str) -> np.ndarray:
         return np.flatnonzero((self.episodes["split"] == split) & (self.windows_per_episode > 0))
 
+    def ranges(self, first: int, stop: int) -> dict[str, tuple[int, int]]:
+        """Geometry.ranges of every array in `reads` (an int8 token array's scales: the tokens' range)."""
+        out = self.geometry.ranges(first, stop)
+        return out | {v2.scales_name(a): out[a] for a in self.scaled}
+
     def read(self, ep: int, name: str, start: int, stop: int, out: np.ndarray | None = None) -> np.ndarray:
-        """Frames [start, stop) of array `name` of episode row `ep`: one cache read (into `out` if given)."""
+        """Frames [start, stop) of array `name` of episode row `ep` as stored: one cache read (into `out`)."""
         cache = self.caches[int(self.episodes["cache"][ep])]
-        return cache.frames(int(self.episodes["episode_index"][ep]), name, start, stop, out=out)
+        return cache.raw_frames(int(self.episodes["episode_index"][ep]), name, start, stop, out=out)
+
+    def decode(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A batch as read (`WindowBatches(raw=True)`) -> the batch contract, on the batch's device: int8
+        tokens dequantized, uint8 RGB targets normalized (both float16, the dtype version 1 stored)."""
+        out = dict(batch)
+        for key in [k for k in batch if f"{k}_scales" in batch]:
+            out[key] = v2.dequantize_tokens(out[key], out.pop(f"{key}_scales")).to(torch.float16)
+        if "rgb_target" in out and out["rgb_target"].dtype == torch.uint8:
+            out["rgb_target"] = v2.normalize_targets(out["rgb_target"], self.preprocessing).to(torch.float16)
+        return out
 
     def low_dim(self, ep: int) -> dict[str, np.ndarray]:
         """The LOW_DIM arrays of a whole episode, read on first use in this process."""
@@ -170,10 +221,9 @@ class WindowIndex:
         return self.caches[self.episodes["cache"][ep]].text_embeds[self.episodes["task_index"][ep]]
 
     def frame_fields(self) -> dict[str, tuple[tuple, torch.dtype]]:
-        """(shape, dtype) of one frame of each array a window reads."""
-        specs, dims = {s.name: s for s in v1.FRAME_ARRAYS}, {**self.caches[0].dims, "F": 1}
-        return {a: (v1.concrete_shape(specs[a], dims)[1:], getattr(torch, specs[a].dtype))
-                for a, *_ in self.geometry.reads()}
+        """(shape, dtype) of one stored frame of each array a window reads."""
+        specs, dims = self.caches[0].specs, {**self.caches[0].dims, "F": 1}
+        return {a: (v2.concrete_shape(specs[a], dims)[1:], getattr(torch, specs[a].dtype)) for a, *_ in self.reads}
 
     def frame_bytes(self) -> dict[str, int]:
         """Bytes per frame of each array a window reads."""
@@ -185,20 +235,21 @@ TARGET_HALVES = {"rgb_primary": 0, "rgb_wrist": 1}
 
 
 class WindowBatches:
-    """Micro-batches in the batch contract, allocated whole (pinned for CUDA) and filled in place: the cache
-    reader writes each window's frames straight into its slot, so there are no per-sample tensors and no
-    collate. One slice read per image-token and RGB-target array per window; the LOW_DIM arrays come from
-    the per-episode memo."""
+    """Micro-batches, allocated whole (pinned for CUDA) and filled in place: the cache reader writes each
+    window's frames straight into its slot, so there are no per-sample tensors and no collate. One slice read
+    per image-token and RGB-target array per window; the LOW_DIM arrays come from the per-episode memo.
+    `raw`: batches as stored, for `WindowIndex.decode` on the training device (the trainer's loader); else in
+    the batch contract, decoded here."""
 
-    def __init__(self, index: WindowIndex):
-        self.index, self.frame, self.memory = index, index.frame_fields(), index.memory
+    def __init__(self, index: WindowIndex, raw: bool = False):
+        self.index, self.frame, self.memory, self.raw = index, index.frame_fields(), index.memory, raw
         text = index.caches[0].text_embeds
         self.text = (text.shape[1:], torch.from_numpy(text[:0]).dtype)
 
     def sample_fields(self) -> dict[str, tuple[tuple, torch.dtype]]:
         """Batch key -> (shape of one sample, dtype)."""
         fields = {}
-        for a, key, _, n in self.index.geometry.reads():
+        for a, key, _, n in self.index.reads:
             shape, dtype = self.frame[a]
             if key in TARGET_HALVES:
                 fields["rgb_target"] = ((2 * shape[0], *shape[1:]), dtype)
@@ -215,7 +266,7 @@ class WindowBatches:
     def slots(self, arrays: dict[str, np.ndarray], j: int) -> dict[str, np.ndarray]:
         """Geometry.reads() key -> where window j of a batch (as numpy views) keeps those frames."""
         out = {}
-        for _, key, _, _ in self.index.geometry.reads():
+        for _, key, _, _ in self.index.reads:
             if key in TARGET_HALVES:
                 r, h = arrays["rgb_target"].shape[1] // 2, TARGET_HALVES[key]
                 out[key] = arrays["rgb_target"][j:j + 1, h * r:(h + 1) * r].reshape(1, r, -1)
@@ -227,11 +278,13 @@ class WindowBatches:
         """The micro-batch of window ids `windows`, read from the cache (the LOW_DIM arrays from the memo)."""
         def read(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
             low = self.index.low_dim(ep)
-            for a, key, o, n in self.index.geometry.reads():
+            for a, key, o, n in self.index.reads:
+                lo, hi, pad = self.index.geometry.clamp(u + o, n)
                 if a in low:
-                    np.copyto(slots[key], low[a][u + o:u + o + n])
+                    np.copyto(slots[key][pad:], low[a][lo:hi])
                 else:
-                    self.index.read(ep, a, u + o, u + o + n, out=slots[key])
+                    self.index.read(ep, a, lo, hi, out=slots[key][pad:])
+                repeat_first(slots[key], pad)
         return self._assemble(windows, pin, read)
 
     def cut(self, windows: Sequence[int], episodes: dict[int, dict[str, torch.Tensor]], pin: bool = False
@@ -239,8 +292,10 @@ class WindowBatches:
         """The micro-batch of `windows` cut from buffered episodes (`read_episode` items): one copy per array
         and window. numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)."""
         def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
-            for a, key, _, n in self.index.geometry.reads():
-                np.copyto(slots[key], episodes[ep][a][u:u + n].numpy())
+            for a, key, o, n in self.index.reads:
+                (lo, hi, pad), base = self.index.geometry.clamp(u + o, n), self.index.geometry.buffer_start(o)
+                np.copyto(slots[key][pad:], episodes[ep][a][lo - base:hi - base].numpy())
+                repeat_first(slots[key], pad)
         return self._assemble(windows, pin, copy)
 
     def _assemble(self, windows: Sequence[int], pin: bool, copy_window) -> dict[str, torch.Tensor]:
@@ -251,15 +306,16 @@ class WindowBatches:
             ep = int(self.index.window_episode[w])
             copy_window(ep, int(self.index.window_start[w]), self.slots(arrays, j))
             arrays["text_embeds"][j] = self.index.text_embeds(ep)
-        return batch
+        return batch if self.raw else self.index.decode(batch)
 
 
 def read_episode(index: WindowIndex, ep: int) -> dict[str, torch.Tensor]:
     """The frames all windows of episode row `ep` need, one read per array (each frame read once): array ->
-    frames from its offset in Geometry.reads() on, so window u's frames of every array start at u."""
-    n, out, fields = int(index.windows_per_episode[ep]), {}, index.frame_fields()
-    for a, (lo, hi) in index.geometry.ranges(0, n).items():
+    frames from Geometry.buffer_start of its offset on (what `WindowBatches.cut` indexes)."""
+    n, out, fields, first = int(index.windows_per_episode[ep]), {}, index.frame_fields(), index.geometry.first_start
+    for a, (lo, hi) in index.ranges(first, first + n).items():
         shape, dtype = fields[a]
+        lo = max(0, lo)
         out[a] = index.memory.empty((hi - lo, *shape), dtype)
         index.read(ep, a, lo, hi, out=out[a].numpy())
     return out

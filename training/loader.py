@@ -2,7 +2,8 @@
 
 Loading is reads and copies, both of which release the GIL (`os.preadv`, numpy copies), so it runs in
 threads of the training process: no worker processes, no shared-memory hand-over, no pickling. Every batch
-is allocated whole (pinned for CUDA) and filled in place.
+is allocated whole (pinned for CUDA) and filled in place, with the values as stored (uint8 RGB pixels, int8 or
+float16 tokens): the trainer decodes them on its device (`WindowIndex.decode`).
 
 window mode: `workers` threads fill whole micro-batches; each window's frames are read by the kernel straight
   into its slot (one slice read per image-token / RGB-target array per window; a context frame is read again
@@ -55,7 +56,7 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
                   ) -> Iterator[Batch]:
     """This rank's micro-batches of `epoch`, beginning with micro-batch number `start` of the epoch."""
     first = start * order.batch_size
-    batches = WindowBatches(order.index)
+    batches = WindowBatches(order.index, raw=True)
     if order.mode == "window":
         stream = order.window_stream(epoch)[first:]
         yield from ordered_map(partial(batches.fill, pin=pin), _chunks(stream, order.batch_size), workers,
@@ -95,17 +96,18 @@ def eval_batches(index: WindowIndex, batch_size: int, max_batches, workers: int 
     windows = index.windows("val")
     if max_batches is not None:
         windows = windows[:max_batches * batch_size]
-    return ordered_map(partial(WindowBatches(index).fill, pin=pin), _chunks(windows, batch_size), workers,
+    return ordered_map(partial(WindowBatches(index, raw=True).fill, pin=pin), _chunks(windows, batch_size), workers,
                        2 * workers)
 
 
 def bytes_per_window(index: WindowIndex, mode: str) -> float:
-    """Bytes read from the cache per training window, over the train split, in either mode."""
-    geometry, frame = index.geometry, index.frame_bytes()
+    """Bytes per training window of the arrays as stored (before the RGB targets' codec, which stage one's
+    writes and the reader's decompression handle), over the train split, in either mode."""
+    frame = index.frame_bytes()
     eps = index.episodes_of("train")
     windows = float(index.windows_per_episode[eps].sum())
     if mode == "window":  # image tokens and targets per window, LOW_DIM arrays once per episode
-        per_window = sum(frame[a] * n for a, _, _, n in geometry.reads() if a not in LOW_DIM)
+        per_window = sum(frame[a] * n for a, _, _, n in index.reads if a not in LOW_DIM)
         return per_window + sum(frame[a] for a in LOW_DIM) * index.episodes["length"][eps].sum() / windows
     return sum(frame[a] * (hi - lo) for ep in eps
-               for a, (lo, hi) in geometry.ranges(0, int(index.windows_per_episode[ep])).items()) / windows
+               for a, (lo, hi) in index.ranges(0, int(index.windows_per_episode[ep])).items()) / windows

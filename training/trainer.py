@@ -21,6 +21,7 @@ from torch import nn
 
 from cache_schemas import SCHEMA_VERSION, v1
 from common.devices import resolve_device
+from common.distributed import Dist
 from common.interrupt import DeferredInterrupt
 from common.progress import progress
 from model.config import PRESETS, WorldDiTConfig
@@ -36,22 +37,6 @@ from training.order import DataOrder, noise_seed
 
 LOSSES = ("loss", "loss_action", "loss_rgb")
 VAL_STREAM = 1  # noise stream of validation batches (training uses 0)
-
-
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @classmethod
-    def from_env(cls) -> "Dist":
-        return cls(int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)),
-                   int(os.environ.get("LOCAL_RANK", 0)))
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
 
 
 class Objective(nn.Module):
@@ -80,7 +65,7 @@ class Trainer:
         self.caches = open_caches(cfg.caches)
         self.encoders = self.caches[0].encoders
         self.instructions = task_instructions(self.caches)
-        self.index = WindowIndex(self.caches, Geometry(cfg.context_steps, cfg.horizon))
+        self.index = WindowIndex(self.caches, Geometry(cfg.context_steps, cfg.horizon, cfg.pad_start))
         self.order = DataOrder(self.index, cfg.shuffle, cfg.batch_size, cfg.grad_accum, cfg.seed,
                                self.dist.rank, self.dist.world, cfg.shuffle_episodes)
         self.steps_per_epoch = self.order.steps_per_epoch
@@ -180,9 +165,9 @@ class Trainer:
         return "\n".join([
             f"[train] network  {cfg.model}: {params / 1e6:.3f}M trainable parameters (hidden {net.hidden}, "
             f"depth {net.depth}, C={net.context_steps}, H={net.horizon}, {net.rgb_tokens} RGB tokens), {source}",
-            f"[train] data     {', '.join(str(c.root) for c in self.caches)}: {train} train windows over "
-            f"{len(self.order.episodes)} episodes, {val} val windows; shuffle {cfg.shuffle}, {cfg.workers} loader "
-            f"threads",
+            f"[train] data     {', '.join(str(c.root) for c in self.caches)}: {train} train windows"
+            f"{' (start-padded)' if cfg.pad_start else ''} over {len(self.order.episodes)} episodes, {val} val "
+            f"windows; shuffle {cfg.shuffle}, {cfg.workers} loader threads",
             f"[train] batch    global batch {cfg.batch_size * cfg.grad_accum * self.dist.world} = {cfg.batch_size} "
             f"micro x {cfg.grad_accum} accumulation x {self.dist.world} world",
             f"[train] schedule {self.total_steps} steps ({self.steps_per_epoch} steps/epoch), lr {cfg.lr:g} with "
