@@ -125,3 +125,4 @@ bench:
 	$(PYTHON) bench/sampler.py
 	$(PYTHON) bench/train_throughput.py
 	$(PYTHON) bench/eval_throughput.py
+	$(PYTHON) bench/decode.py

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from cache_schemas.v1 import task_name
+from pipeline.sources import DemoArrays, EpisodeRef, SourceFormatError, SourceTask
+from simulator.protocol import IMAGE_CONVENTION as RENDERED_CONVENTION
 
 # obs/<key>: trailing shape (None = any size) and dtype kind ("u" uint8 images, "f" float).
 OBS_ARRAYS = {
@@ -25,7 +27,7 @@ DEMO_ARRAYS = {"actions": ((7,), "f")}
 DEMO_KEY = re.compile(r"^demo_(\d+)$")
 
 
-class LiberoFormatError(ValueError):
+class LiberoFormatError(SourceFormatError):
     """A raw file that does not follow the LIBERO layout; the message names the file, demo and key."""
 
 
@@ -84,26 +86,15 @@ def _as_stored(x: np.ndarray) -> np.ndarray:
     return x if x.dtype == np.uint8 else x.astype(np.float64)
 
 
-@dataclass
-class DemoArrays:
-    """The arrays of one demo that stage one caches, validated."""
-
-    agentview_rgb: np.ndarray
-    eye_in_hand_rgb: np.ndarray
-    ee_states: np.ndarray
-    gripper_states: np.ndarray
-    joint_states: np.ndarray
-    actions: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.actions)
-
-    def select(self, keep: np.ndarray) -> "DemoArrays":
-        return DemoArrays(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
-
-
 class LiberoFile:
-    """A raw task file: attributes, instruction, image convention and demos in numeric order."""
+    """A raw task file: attributes, instruction, image convention and demos in numeric order.
+
+    Two variants share the layout. The original files (LIBERO's `create_dataset.py`) carry attributes: the
+    instruction in `problem_info`, the image convention in `macros_image_convention`. openvla's regenerated
+    "no_noops" files (`regenerate_libero_dataset.py`: replayed at 256x256, no-ops and failed replays dropped, so
+    demo keys have gaps) carry no attributes at all: the instruction is LIBERO's own file-name wording
+    (`instruction_from_file_name`), and the frames are the simulator's renders saved as they came, upside down
+    like the originals (that script leaves the 180-degree rotation to its later RLDS conversion)."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -119,7 +110,12 @@ class LiberoFile:
         self.demo_keys = sorted(keys, key=lambda k: int(DEMO_KEY.match(k).group(1)))  # demo_2 before demo_10
         if not self.demo_keys:
             raise self._error("", "data", "no demo_<i> groups")
-        self.instruction = self._instruction()
+        self.variant = "original" if self.attrs else "regenerated"
+        if self.variant == "regenerated":
+            self.instruction, self.instruction_from = instruction_from_file_name(self.path.name), "file name"
+            self.image_convention = RENDERED_CONVENTION
+            return
+        self.instruction, self.instruction_from = self._instruction(), "problem_info"
         self.image_convention = self._require_attr("macros_image_convention")
         if self.image_convention not in ("opengl", "opencv"):
             raise self._error("", "macros_image_convention", f"unknown convention {self.image_convention!r}")
@@ -198,6 +194,49 @@ class LiberoFile:
 
 def _decode(v):
     return v.decode() if isinstance(v, bytes) else v
+
+
+def instruction_from_file_name(file_name: str) -> str:
+    """LIBERO's `grab_language_from_filename` applied to a task file: the words of the task name, less the
+    leading `<SCENE>n_` of the capitalized libero_90 / libero_10 names (KITCHEN_SCENE3_turn_on_the_stove ->
+    "turn on the stove"). LIBERO's benchmark gives each task this wording as `task.language`."""
+    name = task_name(file_name)
+    if name[:1].isupper():
+        name = re.sub(r"^.*?SCENE\d+_", "", name)
+    return " ".join(name.split("_"))
+
+
+class LiberoSuite:
+    """One suite's task files as a stage-one source (pipeline.sources.Source); tasks in file-name order."""
+
+    def __init__(self, raw_dir: Path):
+        self.root = Path(raw_dir)
+        self.task_files = [LiberoFile(p) for p in find_task_files(raw_dir)]
+        self.tasks = [SourceTask(f.task_name, f.instruction, f.instruction_from) for f in self.task_files]
+
+    def describe(self) -> dict:
+        variants = sorted({f.variant for f in self.task_files})
+        return {"format": "libero-hdf5", "version": "+".join(variants), "joint_states": "recorded",
+                "image_convention": "per file: macros_image_convention, or the simulator's as rendered "
+                                    f"({RENDERED_CONVENTION}) for regenerated files without attributes"}
+
+    def files(self) -> list[Path]:
+        return [f.path for f in self.task_files]
+
+    def episodes(self) -> list[EpisodeRef]:
+        return [EpisodeRef(i, f.path.name, key) for i, f in enumerate(self.task_files) for key in f.demo_keys]
+
+    def actions(self, ep: EpisodeRef) -> np.ndarray:
+        return self.task_files[ep.task_index].actions(ep.key)
+
+    def load(self, ep: EpisodeRef) -> DemoArrays:
+        return self.task_files[ep.task_index].load(ep.key)
+
+    def image_convention(self, ep: EpisodeRef) -> str:
+        return self.task_files[ep.task_index].image_convention
+
+    def origin(self, ep: EpisodeRef) -> dict:
+        return {"file": ep.file, "demo_key": ep.key, "variant": self.task_files[ep.task_index].variant}
 
 
 def find_task_files(raw_dir: Path) -> list[Path]:

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from pipeline.libero_hdf5 import LiberoFile, find_task_files
+from common.errors import ConfigError
+from pipeline.sources import EpisodeRef, Source
 
 NOOP_THRESHOLD = 1e-4
 
@@ -18,8 +18,8 @@ NOOP_THRESHOLD = 1e-4
 class EpisodePlan:
     episode_index: int
     task_index: int
-    source: Path
-    demo_key: str
+    ref: EpisodeRef  # the episode in its source
+    origin: dict  # where it came from (Source.origin), for the episodes table
     keep: np.ndarray | None  # indices of kept steps (None: all)
     length: int
     split: str
@@ -46,28 +46,26 @@ def split_of(source_name: str, demo_key: str, val_fraction: float) -> str:
     return "val" if u < val_fraction else "train"
 
 
-def plan_cache(raw_dir: Path, episodes_per_shard: int, max_episodes: int | None = None, drop_noops: bool = False,
-               val_fraction: float = 0.02) -> tuple[list[LiberoFile], list[EpisodePlan]]:
-    """Task files (sorted by name = task order) and the episodes, assigned to shards in order."""
+def plan_cache(source: Source, episodes_per_shard: int, max_episodes: int | None = None, drop_noops: bool = False,
+               val_fraction: float = 0.02) -> list[EpisodePlan]:
+    """The source's episodes (in its task order), filtered and assigned to shards in order."""
     if episodes_per_shard < 1:
-        raise ValueError("--episodes-per-shard must be >= 1")
-    tasks = [LiberoFile(p) for p in find_task_files(raw_dir)]
+        raise ConfigError("--episodes-per-shard must be >= 1")
     episodes: list[EpisodePlan] = []
-    for task_index, task in enumerate(tasks):
-        for key in task.demo_keys:
-            if max_episodes is not None and len(episodes) >= max_episodes:
-                break
-            actions = task.actions(key)
-            keep = np.flatnonzero(noop_keep_mask(actions)) if drop_noops else None
-            length = len(actions) if keep is None else len(keep)
-            if length == 0:
-                continue
-            episodes.append(EpisodePlan(len(episodes), task_index, task.path, key, keep, length,
-                                        split_of(task.path.name, key, val_fraction)))
+    for ref in source.episodes():
+        if max_episodes is not None and len(episodes) >= max_episodes:
+            break
+        actions = source.actions(ref)
+        keep = np.flatnonzero(noop_keep_mask(actions)) if drop_noops else None
+        length = len(actions) if keep is None else len(keep)
+        if length == 0:
+            continue
+        episodes.append(EpisodePlan(len(episodes), ref.task_index, ref, source.origin(ref), keep, length,
+                                    split_of(ref.file, ref.key, val_fraction)))
     if not episodes:
-        raise ValueError(f"{raw_dir}: no episodes to cache")
+        raise ConfigError(f"{source.root}: no episodes to cache (--max-episodes or --drop-noops left none)")
     _assign_shards(episodes, episodes_per_shard)
-    return tasks, episodes
+    return episodes
 
 
 def _assign_shards(episodes: list[EpisodePlan], episodes_per_shard: int) -> None:

@@ -7,19 +7,19 @@ import multiprocessing as mp
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from cache_schemas import v1
+from common.progress import progress
 from pipeline import encoders as enc
-from pipeline.libero_hdf5 import LiberoFile
 from pipeline.plan import EpisodePlan
 from pipeline.shard_writer import write_shard
+from pipeline.sources import Source, source_of
 
 
-def _write_all(cfg, out: Path, shards: dict[int, list[EpisodePlan]], encoder, record: dict, on_frames) -> None:
-    files = {p: LiberoFile(p) for p in {ep.source for eps in shards.values() for ep in eps}}
+def _write_all(cfg, out: Path, source: Source, shards: dict[int, list[EpisodePlan]], encoder, record: dict,
+               on_frames) -> None:
     for shard, episodes in shards.items():
-        write_shard(out, shard, episodes, files, encoder, cfg.batch_size, v1.dims_from_manifest(record), on_frames)
+        write_shard(out, shard, episodes, source, encoder, cfg.batch_size, v1.dims_from_manifest(record), on_frames)
 
 
 def _worker(cfg, out: Path, shards: dict, record: dict, threads: int, queue) -> None:
@@ -29,17 +29,17 @@ def _worker(cfg, out: Path, shards: dict, record: dict, threads: int, queue) -> 
                                      enc.resolve_dtype(cfg.dtype, device))
     if encoder.identity["checksum"] != record["encoders"]["image"]["checksum"]:
         raise enc.EncoderMismatchError("a worker loaded other image-encoder weights than the build records")
-    _write_all(cfg, out, shards, encoder, record, queue.put)
+    _write_all(cfg, out, source_of(cfg), shards, encoder, record, queue.put)  # its own handles, like its encoder
 
 
-def run_shards(cfg, out: Path, shards: dict[int, list[EpisodePlan]], encoder, record: dict,
+def run_shards(cfg, out: Path, source: Source, shards: dict[int, list[EpisodePlan]], encoder, record: dict,
                show_progress: bool = True) -> None:
     total = sum(ep.length for eps in shards.values() for ep in eps)
-    bar = tqdm(total=total, unit="frame", desc="encoding", disable=not show_progress or total == 0, smoothing=0.1)
+    bar = progress(total=total, unit="frame", desc="encoding", disable=not show_progress or total == 0, smoothing=0.1)
     try:
         workers = max(1, min(cfg.workers, len(shards)))
         if workers == 1:
-            _write_all(cfg, out, shards, encoder, record, bar.update)
+            _write_all(cfg, out, source, shards, encoder, record, bar.update)
             return
         ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch/HDF5 state
         queue = ctx.Queue()

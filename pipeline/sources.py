@@ -1,0 +1,116 @@
+"""Where stage one's demonstrations come from: one small interface over every supported source, so planning
+and shard writing never know which format they read (docs/DATA_SOURCES.md).
+
+A source is a whole input directory: one suite's LIBERO HDF5 task files (`pipeline.libero_hdf5`, the original
+files or openvla's regenerated "no_noops" ones) or one LeRobot dataset (`pipeline.lerobot`, v2.x or v3.0). It
+lists its tasks (LIBERO task name + instruction), its episodes, and hands out each episode's arrays in the raw
+HDF5 layout (`DemoArrays`) together with the image convention its frames are stored in, so that the cached
+tokens of one physical frame are the same whichever source it came from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from common.errors import ConfigError, UserError
+
+SOURCE_KINDS = ("auto", "libero-hdf5", "lerobot")
+
+
+class SourceFormatError(UserError, ValueError):
+    """A source that does not follow its format; the message names the file and the place in it."""
+
+
+@dataclass
+class DemoArrays:
+    """The arrays of one demo that stage one caches, validated, in the raw HDF5 layout."""
+
+    agentview_rgb: np.ndarray  # (T, H, W, 3) uint8, in the source's image convention
+    eye_in_hand_rgb: np.ndarray  # (T, H, W, 3) uint8
+    ee_states: np.ndarray  # (T, 6) eef position + axis-angle
+    gripper_states: np.ndarray  # (T, 2) finger positions
+    joint_states: np.ndarray  # (T, 7) arm joint positions; zeros where the source has none (see SourceTask)
+    actions: np.ndarray  # (T, 7)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def select(self, keep: np.ndarray) -> "DemoArrays":
+        return DemoArrays(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
+
+
+@dataclass(frozen=True)
+class SourceTask:
+    name: str  # LIBERO task name (as in `<name>_demo.hdf5`): how `worlddit eval` finds the task
+    instruction: str  # the words the text encoder embeds
+    instruction_from: str  # where the words came from: "problem_info", "file name" or "tasks table"
+
+
+@dataclass(frozen=True)
+class EpisodeRef:
+    task_index: int  # into Source.tasks
+    file: str  # episodes table `source_file`: the HDF5 file name, or the LeRobot dataset's directory name
+    key: str  # episodes table `demo_key`: "demo_<i>", or "episode_<index:06d>"
+
+
+class Source(Protocol):
+    root: Path
+    tasks: list[SourceTask]
+
+    def describe(self) -> dict:
+        """Format, version and conventions, for the manifest's `source`; a re-run must match it."""
+
+    def files(self) -> list[Path]:
+        """Every file the cache's bytes depend on (checksummed into the build record)."""
+
+    def episodes(self) -> list[EpisodeRef]:
+        """All episodes, grouped by task in task order."""
+
+    def actions(self, ep: EpisodeRef) -> np.ndarray:
+        """(T, 7) float32 actions only: cheap, for planning."""
+
+    def load(self, ep: EpisodeRef) -> DemoArrays:
+        """Every cached array of one episode, validated."""
+
+    def image_convention(self, ep: EpisodeRef) -> str:
+        """'opengl' (upside down, as robosuite renders) or 'opencv' (upright) for this episode's frames."""
+
+    def origin(self, ep: EpisodeRef) -> dict:
+        """Where the episode came from (file + demo key, or dataset + episode index + files), JSON-ready."""
+
+
+def detect_kind(root: Path) -> str:
+    """'lerobot' for a directory with meta/info.json, 'libero-hdf5' for one with *_demo.hdf5 files."""
+    root = Path(root)
+    if (root / "meta" / "info.json").is_file():
+        return "lerobot"
+    if any(root.glob("*_demo.hdf5")):
+        return "libero-hdf5"
+    raise FileNotFoundError(f"{root}: neither LIBERO HDF5 task files (*_demo.hdf5) nor a LeRobot dataset "
+                            f"(meta/info.json); pass the directory that holds one of them")
+
+
+def open_source(root: Path, kind: str = "auto", suite: str | None = None,
+                camera_keys: tuple[str, str] | None = None) -> Source:
+    """The source in `root`, of `kind` (one of SOURCE_KINDS). `suite` keeps a multi-suite LeRobot dataset's
+    episodes of that LIBERO suite; `camera_keys` (primary, wrist) overrides LeRobot camera detection."""
+    if kind not in SOURCE_KINDS:
+        raise ConfigError(f"--source {kind!r}: expected one of {', '.join(SOURCE_KINDS)}")
+    kind = detect_kind(root) if kind == "auto" else kind
+    if kind == "lerobot":
+        from pipeline.lerobot import LeRobotSource
+
+        return LeRobotSource(root, suite=suite, camera_keys=camera_keys)
+    if camera_keys is not None:
+        raise ConfigError("--camera-keys applies to LeRobot datasets only; LIBERO HDF5 files name their cameras")
+    from pipeline.libero_hdf5 import LiberoSuite
+
+    return LiberoSuite(root)
+
+
+def source_of(cfg) -> Source:
+    """The source a cache configuration (pipeline.build.CacheConfig) names."""
+    return open_source(cfg.raw_dir, cfg.source, cfg.suite, cfg.camera_keys)
