@@ -1,12 +1,15 @@
 """Where a reproduction of the paper on other hardware would silently differ from it: the global batch on any
-process count, the dry-run plan, the fine-tuning statistics, the loss's reduction. CPU only, tiny caches."""
+process count, the dry-run plan, the fine-tuning statistics, the loss's reduction, the evaluator's first contexts
+in training. CPU only, tiny caches."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -15,11 +18,15 @@ from typer.testing import CliRunner
 import cli
 from cache_schemas import open_cache
 from common.errors import ConfigError
+from evaluation.agent import Agent
 from model import WorldDiTPolicy
 from model.io import load_policy
+from pipeline.encoders import load_encoders
+from pipeline.libero_hdf5 import LiberoFile
 from test_model import CFG, make_batch, make_stats, randomized
 from test_train import cache_dir, edited_copy, tiny  # noqa: F401  (cache_dir is a fixture)
 from training import TrainConfig, Trainer, train
+from training.data import Geometry, WindowBatches, WindowIndex, read_episode
 from training.loader import micro_batches
 
 
@@ -155,3 +162,63 @@ def test_gradient_shares_are_logged_and_leave_training_alone(cache_dir, tmp_path
     expected = manual_shares(trainer, batch, 3)
     assert shares == pytest.approx(expected, rel=1e-4, abs=1e-6)
     assert 0 < shares["grad_share_rgb"] < 1
+
+
+# ---- train/eval context parity ---------------------------------------------------------------------------
+class CapturingPolicy:
+    """Records the observation the evaluator's agent asks a chunk for."""
+
+    def __init__(self):
+        self.config, self.calls = SimpleNamespace(context_steps=3, horizon=7), []
+
+    def predict_action_chunk(self, obs, num_steps=None, generator=None):
+        self.calls.append(obs)
+        return torch.zeros(obs["state_ee"].shape[0], self.config.horizon, 7)
+
+
+def test_the_evaluators_first_context_is_a_start_padded_training_window(cache_dir):
+    cache = open_cache(cache_dir)
+    padded, full = (WindowIndex([cache], Geometry(pad_start=pad)) for pad in (True, False))
+    lengths = cache.episodes["length"]
+    assert len(padded.window_start) == len(full.window_start) + 2 * len(lengths)  # C - 1 more per episode
+    assert list(padded.window_start[:3]) == [-2, -1, 0] and padded.windows_per_episode[0] == lengths[0] - 7
+
+    ep = int(np.flatnonzero(cache.episodes["split"] == "train")[0])
+    demo = LiberoFile(cache_dir.parent / "raw" / cache.episodes["source_file"][ep]).load(
+        cache.episodes["demo_key"][ep])
+    image, text = load_encoders(cache.encoders, "cpu", cache.encoders["compute_dtype"])
+    policy = CapturingPolicy()
+    agent = Agent(policy, image, text, torch.device("cpu"))
+    agent.start(0, cache.task_instructions[cache.episodes["task_name"][ep]])
+    agent.observe({0: {"primary": demo.agentview_rgb[0], "wrist": demo.eye_in_hand_rgb[0],
+                       "ee": demo.ee_states[0], "gripper": demo.gripper_states[0]}})
+    agent.act([0])
+    seen = policy.calls[0]
+
+    w = int(np.flatnonzero((padded.window_episode == ep) & (padded.window_start == -2))[0])
+    batches = WindowBatches(padded)
+    read, cut = batches.fill([w]), batches.cut([w], {ep: read_episode(padded, ep)})
+    for key in ("primary_tokens", "wrist_tokens", "state_ee", "state_gripper"):
+        assert torch.equal(seen[key].to(read[key].dtype), read[key]), key
+    # the instruction is no frame of the window (the cache embeds all of a suite's in one batch: float noise)
+    torch.testing.assert_close(seen["text_embeds"], read["text_embeds"])
+    assert all(torch.equal(read[k], cut[k]) for k in read)
+    np.testing.assert_array_equal(read["actions"][0], demo.actions[:7])  # a_0 .. a_6, what step 0 asks for
+    e = int(cache.episodes["episode_index"][ep])
+    target = cache.frames(e, "rgb_target/primary", 7, 8)[0]  # still frame i + H
+    np.testing.assert_array_equal(read["rgb_target"][0, :64], target)
+    # the next padded window: [f0, f0, f1]
+    np.testing.assert_array_equal(read_window(padded, w + 1)["state_ee"][0], demo.ee_states[[0, 0, 1]])
+
+
+def read_window(index: WindowIndex, w: int) -> dict:
+    return WindowBatches(index).fill([w])
+
+
+def test_paper_presets_train_on_start_padded_windows(cache_dir, tmp_path):
+    assert TrainConfig.preset("paper").pad_start and TrainConfig.preset("paper-finetune").pad_start
+    plain, padded = (Trainer(tiny(cache_dir, tmp_path / str(pad), pad_start=pad)) for pad in (False, True))
+    train_episodes = len(plain.order.episodes)
+    assert len(padded.order.windows) == len(plain.order.windows) + 2 * train_episodes
+    assert f"{len(padded.order.windows)} train windows (start-padded)" in padded.plan()
+    assert torch.isfinite(padded.train_step(micro_batches(padded.order, 0, 0))).all()

@@ -52,6 +52,7 @@ class TrainConfig:
     state_noise: float = 0.0              # std of noise on the standardized state inputs (model.config)
     context_steps: int = 3
     horizon: int = 7
+    pad_start: bool = False               # also the C - 1 windows per episode with the evaluator's padded contexts
     rgb_patches: Optional[int] = None     # RGB patches per camera predicted, a sub-grid of the cached 64 (None: all)
     # data
     shuffle: str = "window"               # window: global permutation; episode: episode-local buffer
@@ -120,7 +121,7 @@ class TrainConfig:
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.
 RESUME_FIELDS = ("model", "stats", "batch_size", "global_batch", "grad_accum", "lr", "weight_decay", "betas",
                  "warmup_epochs", "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb",
-                 "loss_reduction", "state_noise", "context_steps", "horizon", "rgb_patches", "shuffle",
+                 "loss_reduction", "state_noise", "context_steps", "horizon", "pad_start", "rgb_patches", "shuffle",
                  "shuffle_episodes", "seed", "epochs", "max_steps")
 
 PRESETS = {
@@ -131,10 +132,11 @@ PRESETS = {
     "demo": TrainConfig(model="demo", max_steps=12000, batch_size=32, lr=1e-3, warmup_steps=2, workers=0,
                         state_noise=0.5, log_every=50, val_every=500, save_every=1000, val_batches=4),
     # The paper's 40 x 2 x 8 GPUs and 32 x 2 x 8 GPUs: on fewer GPUs the accumulation grows, the lr stays.
+    # Start-padded windows: the evaluator's first contexts ([f0, f0, f0], ...) are ones training has seen.
     "paper": TrainConfig(model="paper", epochs=30, batch_size=40, global_batch=640, lr=1e-4, warmup_epochs=1.0,
-                         workers=8, log_every=20, val_every=2000, save_every=2000),
+                         pad_start=True, workers=8, log_every=20, val_every=2000, save_every=2000),
     # Fine-tuning length and warmup are not given by the paper: 20 epochs with a 1-epoch warmup is our choice.
     "paper-finetune": TrainConfig(model="paper", epochs=20, batch_size=32, global_batch=512, lr=1e-4,
-                                  warmup_epochs=1.0, bf16=True, w_action=0.1, w_rgb=0.001, workers=8,
-                                  log_every=20, val_every=1000, save_every=1000),
+                                  warmup_epochs=1.0, pad_start=True, bf16=True, w_action=0.1, w_rgb=0.001,
+                                  workers=8, log_every=20, val_every=1000, save_every=1000),
 }
