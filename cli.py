@@ -233,16 +233,23 @@ def params(
                                help="A training preset (its network) or a network preset: paper, paper-finetune, "
                                     "demo, tiny."),
     as_json: bool = typer.Option(False, "--json", help="Print the counts as JSON."),
+    accounting: bool = typer.Option(False, "--accounting", help="Also where the paper's larger counts could come "
+                                    "from: variants of the network, the frozen encoders' full models."),
 ) -> None:
     """Parameters per module, trainable and frozen, beside the paper's 135.107M trainable / 399.084M total."""
     import json
 
-    from model.params import format_report, param_report
+    from model.params import accounting as paper_accounting
+    from model.params import format_accounting, format_report, param_report
 
     train_presets = _train_presets()
     network = train_presets[preset].model if preset in train_presets else preset
-    report = param_report(_network_presets()[network]())
-    typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+    config = _network_presets()[network]()
+    report, rows = param_report(config), paper_accounting(config) if accounting else []
+    if rows:
+        report["accounting"] = [{"what": what.strip(), "ours": n, "paper": paper} for what, n, paper in rows]
+    typer.echo(json.dumps(report, indent=2) if as_json else
+               format_report(report) + (f"\n\n{format_accounting(rows)}" if rows else ""))
 
 
 # ---- stage two: `train` ------------------------------------------------------------------------------------

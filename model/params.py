@@ -1,8 +1,10 @@
 """Parameter counts: the trainable network per module, and the frozen encoders from their real architectures
-built on the meta device (no weights, no network)."""
+built on the meta device (no weights, no network); `accounting`: readings of the paper's larger counts
+(docs/REPRODUCING.md, "Parameter count")."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -68,4 +70,52 @@ def format_report(report: dict[str, Any]) -> str:
               f"{'total':<{width}}{m(report['total'])}{m(paper['total'])}",
               "paper frozen = full CLIP ViT-B/32 (visual tower too) + MAE with decoder; we count only what "
               "inference runs."]
+    return "\n".join(lines)
+
+
+# The MAE decoder the paper's frozen count includes (He et al., "Masked Autoencoders Are Scalable Vision
+# Learners": the ViT-B default is 8 blocks of width 512 with 16 heads, predicting a patch's pixels).
+MAE_DECODER = {"width": 512, "depth": 8, "heads": 16}
+
+
+def mae_decoder_count(encoder_width: int = 768, tokens: int = 197, patch: int = 16) -> int:
+    """The MAE decoder: embedding, mask token, one position embedding per token, blocks, norm, pixel head."""
+    from timm.models.vision_transformer import Block
+
+    w = MAE_DECODER["width"]
+    with torch.device("meta"):
+        blocks = [Block(w, MAE_DECODER["heads"], 4.0, qkv_bias=True) for _ in range(MAE_DECODER["depth"])]
+        layers = nn.ModuleList([nn.Linear(encoder_width, w), *blocks, nn.LayerNorm(w), nn.Linear(w, patch * patch * 3)])
+    return _count(layers.parameters()) + w + tokens * w
+
+
+def accounting(config: WorldDiTConfig) -> list[tuple[str, int, int]]:
+    """Where the paper's counts could come from: (what, our count, the paper's count) rows, each built from
+    this code's modules. Only the first row is built; the others are readings of the paper we do not follow."""
+    from transformers import CLIPConfig, CLIPModel
+
+    built = sum(trainable_counts(config).values())
+    with torch.device("meta"):
+        net = WorldDiT(config)
+        clip = CLIPModel(CLIPConfig())
+    blocks = [b.adaLN_modulation[-1] for b in net.blocks]
+    heads = [h.adaLN_modulation[-1] for h in (net.action_head, getattr(net, "rgb_head", None)) if h is not None]
+    per_block = _count(net.blocks[0].adaLN_modulation.parameters())
+    wider = sum(m.out_features * m.in_features for m in blocks + heads)  # the extra input columns of a 2H input
+    deeper = sum(trainable_counts(replace(config, depth=config.depth + 1)).values())
+    image = frozen_counts()[f"image_encoder ({IMAGE_ENCODER})"]
+    frozen = _count(clip.parameters()) + image + mae_decoder_count()
+    paper_trainable, paper_frozen = PAPER["trainable"], PAPER["total"] - PAPER["trainable"]
+    return [("trainable, as built (DESIGN.md)", built, paper_trainable),
+            ("  if actions and RGB had their own adaLN modulation per block", built + config.depth * per_block,
+             paper_trainable),
+            ("  if adaLN were fed a 2H-wide conditioning vector (blocks and heads)", built + wider, paper_trainable),
+            (f"  if the backbone had depth {config.depth + 1}", deeper, paper_trainable),
+            ("frozen, full CLIP ViT-B/32 (both towers) + MAE ViT-B/16 with its decoder", frozen, paper_frozen)]
+
+
+def format_accounting(rows: list[tuple[str, int, int]]) -> str:
+    width = max(len(r[0]) for r in rows) + 2
+    lines = [f"{'':<{width}}{'ours':>11}{'paper':>11}"]
+    lines += [f"{what:<{width}}{n / 1e6:10.3f}M{paper / 1e6:10.3f}M" for what, n, paper in rows]
     return "\n".join(lines)

@@ -19,8 +19,9 @@ import cli
 from cache_schemas import open_cache
 from common.errors import ConfigError
 from evaluation.agent import Agent
-from model import WorldDiTPolicy
+from model import WorldDiTConfig, WorldDiTPolicy
 from model.io import load_policy
+from model.params import accounting
 from pipeline.encoders import load_encoders
 from pipeline.libero_hdf5 import LiberoFile
 from test_model import CFG, make_batch, make_stats, randomized
@@ -222,3 +223,14 @@ def test_paper_presets_train_on_start_padded_windows(cache_dir, tmp_path):
     assert len(padded.order.windows) == len(plain.order.windows) + 2 * train_episodes
     assert f"{len(padded.order.windows)} train windows (start-padded)" in padded.plan()
     assert torch.isfinite(padded.train_step(micro_batches(padded.order, 0, 0))).all()
+
+
+# ---- the parameter count -----------------------------------------------------------------------------------
+def test_the_accounting_of_the_papers_counts():
+    rows = {what.strip(): (round(n / 1e4) / 100, round(paper / 1e4) / 100)
+            for what, n, paper in accounting(WorldDiTConfig.paper())}
+    assert list(rows.values()) == [(105.85, 135.11), (131.04, 135.11), (135.21, 135.11), (124.74, 135.11),
+                                   (263.19, 263.98)]
+    result = CliRunner().invoke(cli.app, ["params", "--accounting", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.output)["accounting"][0]["ours"] == json.loads(result.output)["trainable"]
