@@ -10,7 +10,7 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test cache inspect train pretrain finetune eval params demo bench
+.PHONY: install test lint cache inspect train pretrain finetune eval params demo bench
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -21,6 +21,9 @@ install:
 
 test:
 	$(PYTHON) -m pytest -q
+
+lint:
+	$(PYTHON) -m ruff check .
 
 cache:
 	$(WORLDDIT) cache $(RAW) --suite $(SUITE) --out $(CACHE)
@@ -44,14 +47,14 @@ eval:
 params:
 	$(WORLDDIT) params --preset paper
 
-# Several GPUs: torchrun --nproc-per-node 8 -m cli train ... (paper fine-tune: 32 x 2 x 8 GPUs = 512).
+# Several GPUs: torchrun --nproc-per-node 8 -m cli train ... (the presets' global batch stays the paper's).
 
 # ---- the embedded end-to-end demo (CPU, no downloads) -------------------------------------------------------
 # Scripted demonstrations of one libero_spatial task recorded in the simulator (init states 0 .. N-1), once clean
 # and once with noise injection (noisy actions executed, clean expert labels), a small image encoder pretrained
 # as an MAE on the clean frames, stage one, stage two and stage three on init states never demonstrated.
 # DEMO_CLEAN=0: no clean recording; the MAE learns from frames of the clean expert rendered every
-# DEMO_FRAME_STRIDE-th state (`worlddit demo-frames`, 5 instead of 25 min); README, "Demo results".
+# DEMO_FRAME_STRIDE-th state (`worlddit demo-frames`, much faster than a clean recording); docs/DEMO_RESULTS.md.
 # Real runs use the pretrained MAE ViT-B/16 and CLIP encoders instead of these tiny ones.
 DEMO            ?= demo_out
 DEMO_SUITE      ?= libero_spatial

@@ -29,7 +29,7 @@ class GraspPlan:
     tolerance: float = 0.01  # m; a reaching phase ends within this distance of its target
     max_phase_steps: int = 60  # a reaching phase that has not converged by then moves on anyway
     # Half the controller's range (2.5 cm per step): with 3 actions executed per replan, a policy imitating a
-    # full-speed expert commits to 15 cm of motion between observations, and was seen to overshoot.
+    # full-speed expert would commit to 15 cm of motion between observations, too much to correct in time.
     max_speed: float = 0.5
 
 

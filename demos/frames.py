@@ -1,9 +1,9 @@
 """`worlddit demo-frames`: camera frames of the clean scripted expert, for pretraining the demo's image encoder.
 
 An encoder learns from frames alone, without actions, so no demonstration is recorded: the expert runs in a
-non-rendering environment (about 15 ms per step), its grasp offset found as the recorder finds it, and every
-`stride`-th MuJoCo state of the successful run is rendered by a second environment set to that state (about
-0.2 s per frame pair), instead of rendering every step. One `<TASK_NAME>_frames.hdf5` per task. Each init
+non-rendering environment (physics only), its grasp offset found as the recorder finds it, and every
+`stride`-th MuJoCo state of the successful run is rendered by a second environment set to that state, instead
+of rendering every step (rendering is most of a rendered step's cost). One `<TASK_NAME>_frames.hdf5` per task. Each init
 state's frames are saved as it finishes, so an interrupted run resumes where it stopped.
 """
 

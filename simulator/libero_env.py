@@ -33,8 +33,8 @@ def env_class_name(task: TaskInfo) -> str:
 class LiberoEnv:
     """One LIBERO task. `reset(init_index)` puts the scene in the protocol's first state for that init state.
 
-    render=False builds no renderer and returns no camera frames (about 15 ms per step instead of about
-    0.2 s): for probing plans with privileged information. Close it explicitly (or use `with`): robosuite's
+    render=False builds no renderer and returns no camera frames (a step then costs the physics alone): for
+    probing plans with privileged information. Close it explicitly (or use `with`): robosuite's
     render context otherwise dies in a destructor after EGL is gone and prints a traceback at exit.
     """
 
@@ -84,7 +84,7 @@ class LiberoEnv:
     def observe(self, sim_state: np.ndarray) -> dict:
         """The observation of MuJoCo state `sim_state` (another env's `sim_state()` of the same task), without
         stepping: frames of a non-rendering rollout are rendered here from its states. An env never reset is
-        reset first: its scene was seen to render differently (2 grey levels on average)."""
+        reset first: before its first reset a LIBERO scene does not render a state as a reset one does."""
         if not self._was_reset:
             self.reset(0)
         return self._env.regenerate_obs_from_state(sim_state)

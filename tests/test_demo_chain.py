@@ -1,4 +1,4 @@
-"""The three stages together on real simulator data (issue 6, make demo shortened for CI): scripted
+"""The three stages together on real simulator data (make demo shortened for CI): scripted
 demonstrations recorded in LIBERO, clean expert frames and a tiny MAE encoder pretrained on them, stage one,
 a few training steps, one short closed-loop episode. Also the
 live-vs-recorded agreement: what stage three builds from a live observation equals what stage one cached from

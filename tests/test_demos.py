@@ -117,7 +117,7 @@ def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, 
 def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_frames(recorded):
     """demo-frames renders states of a non-rendering run in a second env. robosuite samples a stepped env's
     cameras inside the control step, `observe` at its end, so the frames may differ by a fraction of one step's
-    motion (measured over 24 noisy steps: 0.15 to 0.29 of the change between consecutive recorded frames)."""
+    motion, never by a whole step's."""
     _, demo = recorded  # init 3, noise 0.3, 4 steps
 
     def diff(a, b):
@@ -127,7 +127,7 @@ def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_fram
         run = rollout(probe, 3, GraspPlan(), noise=0.3, seed=noise_seed(0, 0, 3), max_steps=4, state_stride=3)
         assert len(run.sim_states) == 2  # before steps 0 and 3
         first, fourth = (frames_from_obs(renderer.observe(state)) for state in run.sim_states)
-    assert diff(first["primary"], demo.agentview_rgb[0]) < 0.05  # at rest after settling: ~0.004
+    assert diff(first["primary"], demo.agentview_rgb[0]) < 0.05  # at rest after settling: nearly equal
     for view, key in (("primary", "agentview_rgb"), ("wrist", "eye_in_hand_rgb")):
         recorded_frames = getattr(demo, key)
         one_step = diff(recorded_frames[3], recorded_frames[2])

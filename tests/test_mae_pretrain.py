@@ -31,7 +31,7 @@ def test_mae_learns_a_fixed_batch():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert loss.item() < 0.75 * first  # measured: 1.35 -> 0.88
+    assert loss.item() < 0.75 * first
 
 
 def test_pretrain_encoder_writes_weights_the_cache_can_load(tmp_path):

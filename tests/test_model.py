@@ -1,4 +1,4 @@
-"""The network, flow matching, sampler and policy (issue 3). Tiny preset, fixed seeds, CPU."""
+"""The network, flow matching, sampler and policy . Tiny preset, fixed seeds, CPU."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Stage two (issue 4) on tiny caches made by stage one: windows and batches, data order, loss falls, exact
+"""Stage two on tiny caches made by stage one: windows and batches, data order, loss falls, exact
 resume, DDP equivalence (2 gloo processes), refusal of checkpoints and caches that do not fit. CPU only."""
 
 from __future__ import annotations
