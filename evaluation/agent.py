@@ -16,7 +16,7 @@ import torch
 from evaluation.ensemble import TemporalEnsembler, binarize_gripper
 from evaluation.workers import Observation
 from pipeline.preprocess import preprocess_frames
-from simulator.protocol import ENSEMBLE_K, EXECUTED_ACTIONS, FLOW_STEPS, IMAGE_CONVENTION
+from simulator.protocol import ENSEMBLE_K, EXECUTED_ACTIONS, IMAGE_CONVENTION
 
 VIEWS = ("primary", "wrist")
 _OBS_KEYS = ("primary_tokens", "wrist_tokens", "state_ee", "state_gripper")
@@ -89,5 +89,5 @@ class Agent:
         episodes = [self._episodes[s] for s in slots]
         obs = {key: torch.stack([torch.stack(list(e.history[key])) for e in episodes]) for key in _OBS_KEYS}
         obs["text_embeds"] = torch.stack([e.text_embeds for e in episodes])
-        chunks = self.policy.predict_action_chunk(obs, num_steps=FLOW_STEPS, generator=self.generator)
+        chunks = self.policy.predict_action_chunk(obs, generator=self.generator)  # the checkpoint's flow steps
         return chunks.float().cpu().numpy()

@@ -35,4 +35,3 @@ GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
 # Receding horizon control with temporal ensembling over the policy's chunks (of its own horizon H).
 EXECUTED_ACTIONS = 3  # actions executed before replanning
 ENSEMBLE_K = 0.01  # weights exp(-k * i), i = 0 the oldest prediction for that step
-FLOW_STEPS = 20  # Euler steps of the flow-matching sampler
