@@ -372,6 +372,33 @@ def eval_(
     ))
 
 
+@app.command("select")
+def select_(
+    checkpoints: List[Path] = typer.Argument(..., help="Checkpoint folders, or run folders (all their checkpoints)."),
+    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
+    out: Path = typer.Option(..., help="Output directory: selection/, held_out/, selection.json."),
+    selection_init_states: Optional[int] = typer.Option(
+        None, help="The first init states of each task choose the checkpoint (default 30: the paper's 300 of "
+                   "500 episodes)."),
+    held_out_init_states: Optional[int] = typer.Option(
+        None, help="The next init states evaluate the chosen one (default: all the rest)."),
+    tasks: Optional[str] = typer.Option(None, help="Comma-separated task indices, e.g. 0,3; default: all."),
+    num_envs: Optional[int] = typer.Option(None, help="Simulator worker processes."),
+    max_steps: Optional[int] = typer.Option(None, help="Policy steps per episode; default: the suite's limit."),
+    device: Optional[str] = typer.Option(None, callback=_device, help=f"{DEVICE_NAMES} (torchrun: cuda:LOCAL_RANK)."),
+    resume: bool = typer.Option(False, help="Continue the selection in --out where it stopped."),
+    ensemble_k: Optional[float] = typer.Option(None, help="Temporal ensembling weights exp(-k i)."),
+) -> None:
+    """Stage three with the paper's checkpoint selection: successive halving among checkpoints on the first init
+    states, then the chosen one on the rest; reports the held-out rate and the paper's aggregate."""
+    from evaluation.selection import SelectionConfig, select
+
+    options = dict(selection_init_states=selection_init_states, held_out_init_states=held_out_init_states,
+                   num_envs=num_envs, max_steps=max_steps, device=device, ensemble_k=ensemble_k)
+    select(SelectionConfig(checkpoints=checkpoints, suite=suite, out=out, tasks=_ints(tasks), resume=resume,
+                           **{k: v for k, v in options.items() if v is not None}))
+
+
 # ---- the embedded demo: `demo-data`, `demo-frames` -------------------------------------------------------
 @app.command("demo-data")
 def demo_data(

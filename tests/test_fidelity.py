@@ -1,6 +1,7 @@
 """Where a reproduction of the paper on other hardware would silently differ from it: the global batch on any
 process count, the dry-run plan, the fine-tuning statistics, the loss's reduction, the evaluator's first contexts
-in training. CPU only, tiny caches."""
+in training, the parameter accounting, the paper's staged checkpoint selection (in the simulator). CPU only,
+tiny caches and checkpoints."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import cli
 from cache_schemas import open_cache
 from common.errors import ConfigError
 from evaluation.agent import Agent
+from evaluation.selection import stage_blocks, survivors
 from model import WorldDiTConfig, WorldDiTPolicy
 from model.io import load_policy
 from model.params import accounting
@@ -234,3 +236,62 @@ def test_the_accounting_of_the_papers_counts():
     result = CliRunner().invoke(cli.app, ["params", "--accounting", "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.output)["accounting"][0]["ours"] == json.loads(result.output)["trainable"]
+
+
+# ---- staged checkpoint selection ------------------------------------------------------------------------------
+def test_halving_stages_and_survivors():
+    assert stage_blocks(2, 30) == [(0, 30)]
+    assert stage_blocks(8, 30) == [(0, 10), (10, 10), (20, 10)]
+    assert stage_blocks(5, 30) == [(0, 10), (10, 10), (20, 10)]  # ceil(log2 5) = 3 stages
+    assert stage_blocks(1, 4) == [(0, 4)]
+    with pytest.raises(ConfigError, match="3 halving stages"):
+        stage_blocks(8, 2)
+    a, b, c, d = (Path(f"step_{i}") for i in range(4))
+    assert survivors([a, b, c, d], {a: 5, b: 7, c: 5, d: 1}, 2) == [b, c]  # the tie 5-5 goes to the later c
+    assert survivors([a, b], {a: 0, b: 0}, 1) == [b]
+
+
+def save_checkpoints(run: Path, seeds: tuple[int, ...]) -> list[Path]:
+    """Tiny random policies with the tiny encoders' identity, as a run's checkpoints/step_N."""
+    from model.io import save_policy
+    from pipeline.encoders import load_image_encoder, load_text_encoder
+    from pipeline.tiny_encoders import TINY_VIT, save_tiny_encoders
+
+    files = save_tiny_encoders(run / "encoders")
+    image, text = load_image_encoder(TINY_VIT, weights=files["image"]), load_text_encoder(str(files["text"]))
+    identity = {"image": image.identity, "text": text.identity, "compute_dtype": "float32"}
+    out = []
+    for step, seed in enumerate(seeds, 1):
+        torch.manual_seed(seed)
+        policy = WorldDiTPolicy(WorldDiTConfig.tiny(token_dim=image.token_dim, text_dim=text.dim), make_stats())
+        out.append(run / "checkpoints" / f"step_{step:08d}")
+        save_policy(policy, out[-1], extra={"encoders": identity})
+    return out
+
+
+@pytest.mark.sim
+def test_selection_in_the_simulator_is_resumable_and_reports_both_rates(tmp_path):
+    steps = save_checkpoints(tmp_path / "run", (0, 1))
+    out = tmp_path / "select"
+    args = ["select", str(tmp_path / "run"), "--suite", "libero_spatial", "--out", str(out), "--tasks", "0",
+            "--selection-init-states", "2", "--held-out-init-states", "1", "--max-steps", "2", "--device", "cpu"]
+    result = CliRunner().invoke(cli.app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "selection.json").read_text())
+    assert [Path(p) for p in report["candidates"].values()] == [s.resolve() for s in steps]
+    [stage] = report["stages"]  # two candidates: one stage, on init states 0 and 1
+    assert stage["init_states"] == [0, 1] and all(c["episodes"] == 2 for c in stage["played"].values())
+    assert report["chosen"]["checkpoint"] == str(steps[1].resolve())  # random policies tie at 0: the later
+    assert report["held_out"] == {"successes": 0, "episodes": 1} and report["held_out_rate"] == 0.0
+    assert report["selection"]["episodes"] == 2 and report["paper_aggregate"] == 0.0
+    held = [json.loads(line) for line in (out / "held_out" / "c01_step_00000002" / "results.jsonl").open()]
+    assert [r["init_index"] for r in held] == [2]  # after the selection's init states
+
+    results = sorted(out.rglob("results.jsonl"))
+    before = {p: p.read_text() for p in results}
+    again = CliRunner().invoke(cli.app, args)
+    assert again.exit_code != 0 and "--resume" in again.output
+    resumed = CliRunner().invoke(cli.app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert {p: p.read_text() for p in sorted(out.rglob("results.jsonl"))} == before  # nothing rerun
+    assert json.loads((out / "selection.json").read_text()) == report
