@@ -18,10 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ConfigError
-from demos.record import (
-    EPISODES_DIR, claim_episode_dir, config_record, episode_file, find_plan, finished_run, load_episode_file,
-    requested_init_states, run_per_task, save_episode_file,
-)
+from demos.record import find_plan
+from demos.runs import (EPISODES_DIR, claim_episode_dir, config_record, episode_file, finished_run,
+                        load_episode_file, requested_init_states, run_per_task, save_episode_file)
 from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, write_frames_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
 from simulator.protocol import CAMERA_SIZE

@@ -8,7 +8,6 @@ recorded frame is exactly the one the evaluator sees for that init state. Only s
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -16,16 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import ConfigError
 from demos.expert import GraspPlan, PickPlaceExpert
+from demos.runs import (EPISODES_DIR, claim_episode_dir, config_record, episode_file, finished_run,
+                        load_episode_file, requested_init_states, run_per_task, save_episode_file)
 from pipeline.libero_hdf5 import RawDemo, write_libero_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, TaskInfo, frames_from_obs, state_from_obs, task_info
 from simulator.libero_env import env_class_name, env_kwargs
-from simulator.protocol import CAMERA_SIZE, INIT_STATES_PER_TASK
+from simulator.protocol import CAMERA_SIZE
 
 # Rim offsets the probe tries, in this order: the bowl's rim polygon and its yaw make the best one vary.
 GRASP_OFFSETS_Y = (0.045, 0.04, 0.05, 0.035, 0.055)
-EPISODES_DIR = ".episodes"  # finished episodes of a run in progress; rerunning the command resumes from them
 
 
 @dataclass
@@ -61,7 +60,7 @@ def pick_and_place_objects(env: LiberoEnv) -> tuple[str, str]:
     return goal[0][1], goal[0][2]
 
 
-def noise_seed(seed: int, task_index: int, init_index: int) -> list[int]:
+def action_noise_seed(seed: int, task_index: int, init_index: int) -> list[int]:
     """Per-episode noise stream: the probe and the recording see the same noise, whatever the worker split."""
     return [seed, task_index, init_index]
 
@@ -138,7 +137,7 @@ def write_task_file(out_dir: Path, task: TaskInfo, demos: list[RawDemo], camera_
 
 
 @dataclass
-class EpisodeResult:
+class DemoEpisode:
     task_index: int
     init_index: int
     success: bool
@@ -149,44 +148,14 @@ class EpisodeResult:
     steps: int
 
 
-def episode_file(out: Path, task_index: int, init_index: int) -> Path:
-    """Where a run in progress keeps one finished init state; rerunning the command resumes from these."""
-    return Path(out) / EPISODES_DIR / f"task{task_index:03d}_init{init_index:02d}.npz"
-
-
-def save_episode_file(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> None:
-    """One finished init state (JSON `meta` and its arrays), written atomically: a crash loses at most the one
-    running."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
-    tmp.replace(path)
-
-
-def load_episode_file(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
-    with np.load(path, allow_pickle=False) as data:
-        return json.loads(str(data["meta"])), {k: data[k] for k in data.files if k != "meta"}
-
-
-def claim_episode_dir(out: Path, settings: dict) -> None:
-    """Mark `out`'s episode directory as holding a run with `settings`; one left by an interrupted run with
-    other settings is an error, so a resumed run never mixes two settings."""
-    settings_file = Path(out) / EPISODES_DIR / "settings.json"
-    if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
-        raise ConfigError(f"{out} holds episodes of an interrupted run with other settings "
-                         f"({settings_file.read_text()}); use another --out or delete {settings_file.parent}")
-    settings_file.parent.mkdir(parents=True, exist_ok=True)
-    settings_file.write_text(json.dumps(settings))
-
-
-def _save_episode(path: Path, result: EpisodeResult, demo: RawDemo | None) -> None:
+def _save_episode(path: Path, result: DemoEpisode, demo: RawDemo | None) -> None:
     arrays = {} if demo is None else {f.name: np.asarray(getattr(demo, f.name)) for f in fields(RawDemo)}
     save_episode_file(path, asdict(result), arrays)
 
 
-def _load_episode(path: Path) -> tuple[EpisodeResult, RawDemo | None]:
+def _load_episode(path: Path) -> tuple[DemoEpisode, RawDemo | None]:
     meta, arrays = load_episode_file(path)
-    result = EpisodeResult(**meta)
+    result = DemoEpisode(**meta)
     demo = RawDemo(**{f.name: arrays[f.name] for f in fields(RawDemo)}) if result.success else None
     if demo is not None:
         demo.model_file = str(demo.model_file)
@@ -203,7 +172,7 @@ def find_plan(probe_env: LiberoEnv, init_index: int, **kwargs) -> tuple[float | 
     return None, len(GRASP_OFFSETS_Y), None
 
 
-def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list[int]) -> list[EpisodeResult]:
+def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list[int]) -> list[DemoEpisode]:
     """Worker: probe and record a run of init states of one task, each saved as it finishes; init states
     already saved by an earlier (interrupted) run are skipped."""
     out = Path(cfg.out)
@@ -212,7 +181,7 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
         return [_load_episode(episode_file(out, task_index, i))[0] for i in init_indices]
     with LiberoEnv(cfg.suite, task_index, render=False) as probe_env, LiberoEnv(cfg.suite, task_index) as record_env:
         for init_index in todo:
-            noise = dict(noise=cfg.noise, seed=noise_seed(cfg.seed, task_index, init_index))
+            noise = dict(noise=cfg.noise, seed=action_noise_seed(cfg.seed, task_index, init_index))
             t0 = time.perf_counter()
             chosen, tries, _ = find_plan(probe_env, init_index, **noise)
             t1 = time.perf_counter()
@@ -223,7 +192,7 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
             t2 = time.perf_counter()
             # Rendering does not change the physics, so the rerun repeats the probe; kept only if it succeeded.
             success = recorded is not None and recorded.success
-            result = EpisodeResult(task_index, init_index, success, chosen, tries, t1 - t0, t2 - t1,
+            result = DemoEpisode(task_index, init_index, success, chosen, tries, t1 - t0, t2 - t1,
                                    recorded.steps if recorded else 0)
             _save_episode(episode_file(out, task_index, init_index), result, recorded.demo if success else None)
             print(f"[demo-data] task {task_index} init {init_index}: "
@@ -231,54 +200,6 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
                   f"{recorded.steps if recorded else 0} steps, {t1 - t0:.1f}s probe + {t2 - t1:.1f}s record)",
                   flush=True)
     return [_load_episode(episode_file(out, task_index, i))[0] for i in init_indices]
-
-
-def config_record(cfg) -> dict:
-    """A run's config as its summary stores it (JSON types)."""
-    return json.loads(json.dumps(asdict(cfg), default=str))
-
-
-def finished_run(summary_file: Path, cfg, tool: str) -> dict | None:
-    """The summary of a finished run in this output directory with the same settings (worker count and the
-    spelling of `out` aside), or None when there is none; a finished run with other settings is an error, so a
-    rerun of `make demo` after a crash reuses the recordings and two recordings never mix."""
-    if not summary_file.is_file():
-        return None
-    done = json.loads(summary_file.read_text())
-    ignored = {"workers", "out"}
-    same = {k: v for k, v in done["config"].items() if k not in ignored} == \
-        {k: v for k, v in config_record(cfg).items() if k not in ignored}
-    missing = [t["file"] for t in done["tasks"].values() if "file" in t and not Path(t["file"]).is_file()]
-    if not same or missing:
-        why = f"missing files {missing}" if same else f"other settings ({done['config']})"
-        raise ConfigError(f"{summary_file.parent} holds a finished {tool} run with {why}; use another --out or "
-                         f"delete {summary_file.parent}")
-    print(f"[{tool}] {summary_file.parent} already holds this run ({summary_file.name}); nothing to do "
-          f"(delete the directory to run again)", flush=True)
-    return done
-
-
-def requested_init_states(first_init: int, episodes: int) -> list[int]:
-    """Init states first_init .. first_init + episodes - 1 of every task, checked against the task's count."""
-    if first_init < 0 or first_init + episodes > INIT_STATES_PER_TASK:
-        raise ConfigError(f"init states {first_init}..{first_init + episodes - 1} requested; "
-                         f"each task has 0..{INIT_STATES_PER_TASK - 1}")
-    return list(range(first_init, first_init + episodes))
-
-
-def run_per_task(worker, cfg, init_indices: list[int]) -> list[tuple[int, list]]:
-    """`worker(cfg, task_index, init_indices_part)` for every task of `cfg`, its init states split evenly among
-    `cfg.workers` processes; (task_index, the worker's output) per part, in order."""
-    parts = [chunk.tolist() for chunk in np.array_split(np.array(init_indices, dtype=int), max(1, cfg.workers))
-             if len(chunk)]
-    jobs = [(cfg, t, part) for t in cfg.tasks for part in parts]
-    if cfg.workers > 1:
-        # spawn, not fork: each worker opens its own MuJoCo/EGL context.
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            outputs = pool.starmap(worker, jobs)
-    else:
-        outputs = [worker(*job) for job in jobs]
-    return [(task_index, output) for (_, task_index, _), output in zip(jobs, outputs)]
 
 
 def record_demos(cfg: DemoDataConfig) -> dict:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from demos.expert import GraspPlan, PickPlaceExpert
-from demos.record import DemoDataConfig, noise_seed, pick_and_place_objects, rollout, write_task_file
+from demos.record import DemoDataConfig, action_noise_seed, pick_and_place_objects, rollout, write_task_file
 from pipeline.libero_hdf5 import LiberoFile
 from simulator import LiberoEnv, frames_from_obs, state_from_obs
 
@@ -32,17 +32,17 @@ def test_noise_is_executed_and_reproducible():
         return env.sim_state()
 
     with LiberoEnv("libero_spatial", 0, render=False) as env:
-        noisy = final_state(0.3, noise_seed(0, 0, 1))
-        np.testing.assert_array_equal(final_state(0.3, noise_seed(0, 0, 1)), noisy)  # probe == recording
-        assert not np.allclose(final_state(0.0, noise_seed(0, 0, 1)), noisy)
-        assert not np.allclose(final_state(0.3, noise_seed(1, 0, 1)), noisy)
+        noisy = final_state(0.3, action_noise_seed(0, 0, 1))
+        np.testing.assert_array_equal(final_state(0.3, action_noise_seed(0, 0, 1)), noisy)  # probe == recording
+        assert not np.allclose(final_state(0.0, action_noise_seed(0, 0, 1)), noisy)
+        assert not np.allclose(final_state(0.3, action_noise_seed(1, 0, 1)), noisy)
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """A short rendered recording (a few steps: the layout, not the task, is under test) written to disk."""
     with LiberoEnv("libero_spatial", 0) as env:
-        demo = rollout(env, 3, GraspPlan(), noise=0.3, seed=noise_seed(0, 0, 3), max_steps=4).demo
+        demo = rollout(env, 3, GraspPlan(), noise=0.3, seed=action_noise_seed(0, 0, 3), max_steps=4).demo
         path = write_task_file(tmp_path_factory.mktemp("raw"), env.task, [demo, demo])
     return path, demo
 
@@ -102,10 +102,11 @@ def test_first_recorded_frame_is_the_evaluators_first_frame_and_labels_are_clean
 
 
 def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, tmp_path):
-    from demos.record import EpisodeResult, episode_file, _load_episode, _record_init_states, _save_episode
+    from demos.record import DemoEpisode, _load_episode, _record_init_states, _save_episode
+    from demos.runs import episode_file
 
     _, demo = recorded
-    result = EpisodeResult(0, 7, True, 0.045, 1, 3.0, 30.0, len(demo.actions))
+    result = DemoEpisode(0, 7, True, 0.045, 1, 3.0, 30.0, len(demo.actions))
     _save_episode(episode_file(tmp_path, 0, 7), result, demo)
     loaded_result, loaded = _load_episode(episode_file(tmp_path, 0, 7))
     assert loaded_result == result and loaded.model_file == demo.model_file
@@ -124,7 +125,7 @@ def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_fram
         return np.abs(a.astype(int) - b.astype(int)).mean()
 
     with LiberoEnv("libero_spatial", 0, render=False) as probe, LiberoEnv("libero_spatial", 0) as renderer:
-        run = rollout(probe, 3, GraspPlan(), noise=0.3, seed=noise_seed(0, 0, 3), max_steps=4, state_stride=3)
+        run = rollout(probe, 3, GraspPlan(), noise=0.3, seed=action_noise_seed(0, 0, 3), max_steps=4, state_stride=3)
         assert len(run.sim_states) == 2  # before steps 0 and 3
         first, fourth = (frames_from_obs(renderer.observe(state)) for state in run.sim_states)
     assert diff(first["primary"], demo.agentview_rgb[0]) < 0.05  # at rest after settling: nearly equal
@@ -136,7 +137,8 @@ def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_fram
 
 
 def test_a_finished_recording_is_reused_and_one_with_other_settings_refused(recorded, tmp_path):
-    from demos.record import config_record, record_demos
+    from demos.record import record_demos
+    from demos.runs import config_record
 
     path, _ = recorded
     cfg = DemoDataConfig("libero_spatial", tmp_path, episodes=2, workers=2)
@@ -154,7 +156,7 @@ def test_a_finished_recording_is_reused_and_one_with_other_settings_refused(reco
 
 def test_rendered_frames_survive_a_crash_and_are_not_rendered_again(tmp_path):
     from demos.frames import DemoFramesConfig, record_frames
-    from demos.record import EPISODES_DIR, claim_episode_dir, episode_file, save_episode_file
+    from demos.runs import EPISODES_DIR, claim_episode_dir, episode_file, save_episode_file
     from pipeline.libero_hdf5 import read_frames_file
 
     # An interrupted run left init state 5 rendered (two frame pairs) and init state 6 failed (none).
