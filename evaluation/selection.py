@@ -20,6 +20,7 @@ from typing import Optional
 
 from common.distributed import Dist
 from common.errors import ConfigError
+from common.records import describe_differences
 from evaluation.results import ResultsLog
 from evaluation.runner import EvalConfig, _write_json, evaluate
 from evaluation.workers import EnvFactory, SimulatorEnv
@@ -183,7 +184,6 @@ def _check_out_dir(out: Path, settings: dict, resume: bool) -> None:
         return
     if previous.exists():
         old = json.loads(previous.read_text())
-        changed = [k for k in _RESUME_KEYS if old.get(k) != settings[k]]
+        changed = describe_differences({k: old.get(k) for k in _RESUME_KEYS}, {k: settings[k] for k in _RESUME_KEYS})
         if changed:
-            raise ConfigError(f"--resume: {out} was selected with other settings ({', '.join(changed)} differ); "
-                              f"choose another --out")
+            raise ConfigError(f"--resume: {out} was selected with other settings ({changed}); choose another --out")
