@@ -78,7 +78,8 @@ def _build_record(cfg: CacheConfig, source, image_identity: dict, text_identity:
         "preprocessing": preprocessing_constants(),
         "windows": window_constants(),
         "source": {**source.describe(), "tasks": _task_records(source)},
-        "sources": [{"file": p.relative_to(source.root).as_posix(), "checksum": sha256_file(p)} for p in source.files()],
+        "sources": [{"file": p.relative_to(source.root).as_posix(), "checksum": sha256_file(p)}
+                    for p in source.files()],
         "options": {"episodes_per_shard": cfg.episodes_per_shard, "max_episodes": cfg.max_episodes,
                     "val_fraction": cfg.val_fraction, "drop_noops": cfg.drop_noops,
                     "token_dtype": cfg.token_dtype},

@@ -77,6 +77,8 @@ class LeRobotSource:
         self.state_key = self._feature(STATE_KEYS, 8, "state (ee_states || gripper_states)")
         self.action_key = self._feature(ACTION_KEYS, 7, "action")
         self.joint_key = next((k for k in JOINT_KEYS if _shape(self.features.get(k)) == (7,)), None)
+        self._meta_files: list[Path] = []  # the episode metadata read, for files()
+        self._table: tuple | None = None  # (file, columns, pyarrow table): the last data file read
         found = self._v2_episodes(info) if self.version.startswith("v2") else self._v3_episodes(info)
         self._select(found, suite)
 
@@ -111,6 +113,7 @@ class LeRobotSource:
         path = self.root / "meta" / "episodes.jsonl"
         if not path.is_file():
             raise LeRobotFormatError(f"{path}: missing (a LeRobot {self.version} dataset lists its episodes there)")
+        self._meta_files.append(path)
         out = []
         for line_no, line in enumerate(path.read_text().splitlines(), 1):
             if not line.strip():
@@ -137,12 +140,10 @@ class LeRobotSource:
         need = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index", "dataset_from_index",
                 "dataset_to_index", *(f"videos/{cam}/{c}" for cam in video_cams
                                       for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"))]
+        self._meta_files += files
         out = []
         for path in files:
-            t = _read_parquet(path)
-            missing = [c for c in need if c not in t]
-            if missing:
-                raise LeRobotFormatError(f"{path}: missing columns {missing}")
+            t = _read_parquet(path, need)
             for i in range(len(t["episode_index"])):
                 r = {c: t[c][i] for c in need}
                 videos = {cam: (info["video_path"].format(video_key=cam,
@@ -179,7 +180,6 @@ class LeRobotSource:
         self._episodes = {e.key: e for e in order}
         self._refs = [EpisodeRef(index[names[e.instruction][0]], self.root.name, e.key) for e in order]
         self.suite = suite if suite in SUITES else None
-        self._table: tuple | None = None  # (file, columns, pyarrow table): the last data file read
 
     def describe(self) -> dict:
         return {"format": "lerobot", "version": self.version, "fps": self.fps,
@@ -192,10 +192,9 @@ class LeRobotSource:
                 "task_names_from": self.task_name_from}
 
     def files(self) -> list[Path]:
-        meta = [self.info_path, *sorted((self.root / "meta").rglob("episodes*"))]
         data = {e.data_file for e in self._episodes.values()}
         videos = {v[0] for e in self._episodes.values() for v in e.videos.values()}
-        return [p for p in meta if p.is_file()] + [self.root / f for f in sorted(data | videos)]
+        return [self.info_path, *self._meta_files, *(self.root / f for f in sorted(data | videos))]
 
     def episodes(self) -> list[EpisodeRef]:
         return list(self._refs)
@@ -273,7 +272,10 @@ class LeRobotSource:
         import cv2
 
         col = rows[cam].combine_chunks()
-        blobs = col.field("bytes").to_pylist() if hasattr(col, "field") else [None] * rows.num_rows
+        if not hasattr(col, "field"):
+            raise LeRobotFormatError(f"{self.root / e.data_file}: {cam}: a {col.type} column, expected LeRobot's "
+                                     f"image struct<bytes, path>")
+        blobs = col.field("bytes").to_pylist()
         out = []
         for t, blob in enumerate(blobs):
             image = None if blob is None else cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
@@ -382,11 +384,16 @@ def _read_json(path: Path) -> dict:
         raise LeRobotFormatError(f"{path}: not JSON ({_first_line(e)})") from e
 
 
-def _read_parquet(path: Path) -> dict:
+def _read_parquet(path: Path, columns: list[str]) -> dict:
+    """`columns` of a parquet file as Python lists (an episodes table: small, read once)."""
     import pyarrow.parquet as pq
 
     try:
-        table = pq.read_table(path)
+        names = pq.read_schema(path).names
+        table = pq.read_table(path, columns=[c for c in columns if c in names])
     except Exception as e:  # pyarrow raises several types for damaged files
         raise LeRobotFormatError(f"{path}: cannot be read as parquet ({_first_line(e)})") from e
-    return {name: table.column(name).to_pylist() for name in table.column_names}
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise LeRobotFormatError(f"{path}: missing columns {missing}")
+    return {name: table.column(name).to_pylist() for name in columns}

@@ -32,7 +32,7 @@ class DemoArrays:
     eye_in_hand_rgb: np.ndarray  # (T, H, W, 3) uint8
     ee_states: np.ndarray  # (T, 6) eef position + axis-angle
     gripper_states: np.ndarray  # (T, 2) finger positions
-    joint_states: np.ndarray  # (T, 7) arm joint positions; zeros where the source has none (see SourceTask)
+    joint_states: np.ndarray  # (T, 7) arm joint positions; zeros where the source has none (its describe() says)
     actions: np.ndarray  # (T, 7)
 
     def __len__(self) -> int:

@@ -186,6 +186,9 @@ def test_lerobot_gives_the_raw_files_cache(layout, raw, raw_cache, tiny_encoders
     assert m["joint_states"].startswith("absent") and not got.frames(0, "state/joint", 0, 11).any()
     origin = json.loads(got.episodes["origin"][3])
     assert origin["episode_index"] == 3 and origin["dataset"] == "set"
+    files = [s["file"] for s in got.manifest["sources"]]  # every file read, checksummed
+    assert files[0] == "meta/info.json" and files[1].startswith("meta/episodes") and "data/chunk-000" in files[2]
+    assert any(f.endswith(".mp4") for f in files) == (layout["frames"] == "video")
 
 
 def test_video_one_frame_off_is_caught(raw, raw_cache, tiny_encoders, tmp_path):
