@@ -73,6 +73,11 @@ def _ints(csv: Optional[str]) -> Optional[List[int]]:
         raise ConfigError(f"{csv!r}: expected comma-separated integers, e.g. 0,3") from None
 
 
+def _given(**values):
+    """The options the user gave: None means "the config's default", so every default has one source."""
+    return {k: v for k, v in values.items() if v is not None}
+
+
 def _device(name: Optional[str]) -> Optional[str]:
     """Option callback: a device name this program runs on (None: the config's default)."""
     try:
@@ -156,8 +161,9 @@ def cache(
                                 "damaged shards (what `worlddit inspect` reports)."),
     drop_noops: bool = typer.Option(False, help="Drop no-op actions (|a[:6]| < 1e-4, gripper unchanged)."),
     token_dtype: Optional[str] = typer.Option(
-        None, callback=_choice(lambda: __import__("cache_schemas.v2").v2.TOKEN_DTYPES), help="Image tokens stored as float16 (default) or int8 (per-channel and per-token scales, about "
-                   "half the bytes)."),
+        None, callback=_choice(lambda: __import__("cache_schemas.v2").v2.TOKEN_DTYPES),
+        help="Image tokens stored as float16 (default) or int8 (per-channel and per-token scales, about half "
+             "the bytes)."),
     force: bool = typer.Option(False, help="Build even when the disk's free space is below the projected size."),
     source: Optional[str] = typer.Option(
         None, callback=_choice(lambda: __import__("pipeline.sources").sources.SOURCE_KINDS),
@@ -187,7 +193,10 @@ def _camera_keys(csv: Optional[str]) -> Optional[tuple]:
 
 
 @app.command()
-def inspect(cache_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="A cache directory written by `worlddit cache`.")) -> None:
+def inspect(
+    cache_dir: Path = typer.Argument(..., exists=True, file_okay=False,
+                                     help="A cache directory written by `worlddit cache`."),
+) -> None:
     """Summarize a cache and validate every shard (checksums included)."""
     from cache_schemas.inspect import inspect_cache
 
@@ -209,21 +218,23 @@ def pretrain_encoder(
     sources: list[Path] = typer.Argument(..., exists=True, help="Directories of *_demo.hdf5 and/or *_frames.hdf5 files "
                                           "(worlddit demo-frames) whose frames to learn from."),
     out: Path = typer.Option(..., help="Encoder weights to write (safetensors, timm layout)."),
-    encoder: str = typer.Option("vit_micro_patch16_224", help="timm ViT name (patch 16, 224)."),
-    steps: int = typer.Option(3000),
-    batch_size: int = typer.Option(64),
-    lr: float = typer.Option(1e-3),
-    mask_ratio: float = typer.Option(0.75),
-    frame_stride: int = typer.Option(2, help="Use every n-th frame of every demo (frames files: all)."),
-    device: str = typer.Option("auto", callback=_device, help=DEVICE_NAMES),
-    seed: int = typer.Option(0),
+    encoder: Optional[str] = typer.Option(None, help="timm ViT name (patch 16, 224); default: the tiny demo ViT."),
+    steps: Optional[int] = typer.Option(None, help="Optimizer steps (default 3000)."),
+    batch_size: Optional[int] = typer.Option(None, help="Images per step (default 64)."),
+    lr: Optional[float] = typer.Option(None, help="Peak learning rate (default 1e-3)."),
+    mask_ratio: Optional[float] = typer.Option(None, help="Fraction of patches masked (default 0.75)."),
+    frame_stride: Optional[int] = typer.Option(None, help="Use every n-th frame of every demo (default 2; frames "
+                                               "files: all)."),
+    device: Optional[str] = typer.Option(None, callback=_device, help=DEVICE_NAMES),
+    seed: Optional[int] = typer.Option(None, help="Seed of initialization, masks and order (default 0)."),
 ) -> None:
     """Pretrain a small image encoder as a masked autoencoder on simulator frames (no download needed)."""
     from pipeline.mae_pretrain import MAEConfig
     from pipeline.mae_pretrain import pretrain_encoder as run
 
-    run(MAEConfig(sources=sources, out=out, encoder=encoder, steps=steps, batch_size=batch_size, lr=lr,
-                  mask_ratio=mask_ratio, frame_stride=frame_stride, device=device, seed=seed))
+    run(MAEConfig(sources=sources, out=out, **_given(encoder=encoder, steps=steps, batch_size=batch_size, lr=lr,
+                                                     mask_ratio=mask_ratio, frame_stride=frame_stride,
+                                                     device=device, seed=seed)))
 
 
 # ---- network: `params` ------------------------------------------------------------------------------------
@@ -281,6 +292,10 @@ def train(
     shuffle: Optional[str] = typer.Option(None, callback=_choice(("window", "episode")),
                                           help="window (global permutation) | episode (episode buffer)."),
     workers: Optional[int] = typer.Option(None, help="Loader threads per rank (reading and cutting batches)."),
+    preload: Optional[str] = typer.Option(
+        None, callback=_choice(lambda: __import__("training.config").config.PRELOAD_MODES),
+        help="Hold the train split in host or GPU memory, gathering windows by index (no file I/O per step; "
+             "every rank a full copy); auto picks the GPU, else the host, where it fits. Default: none."),
     val_every: Optional[int] = typer.Option(None, help="Validation loss every N steps."),
     save_every: Optional[int] = typer.Option(None, help="Checkpoint every N steps."),
     keep: Optional[int] = typer.Option(None, help="Keep the last K checkpoints."),
@@ -309,7 +324,7 @@ def train(
     cfg = TrainConfig.preset(
         preset, caches=cache, out=out, init=init, stats=stats, resume=resume or None, epochs=epochs,
         max_steps=max_steps, batch_size=batch_size, global_batch=global_batch, grad_accum=grad_accum, lr=lr,
-        bf16=bf16, ema_decay=ema_decay, compile=compile or None, shuffle=shuffle, workers=workers,
+        bf16=bf16, ema_decay=ema_decay, compile=compile or None, shuffle=shuffle, workers=workers, preload=preload,
         val_every=val_every, save_every=save_every, keep=keep, log_every=log_every, device=device, seed=seed,
         context_steps=context_steps, horizon=horizon, pad_start=pad_start, state_noise=state_noise,
         rgb_patches=rgb_patches, loss_reduction=loss_reduction)
@@ -348,15 +363,19 @@ def eval_(
     suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
     out: Path = typer.Option(..., help="Output directory: results.jsonl, summary.json, videos/, mcap/."),
     tasks: Optional[str] = typer.Option(None, help="Comma-separated task indices, e.g. 0,3; default: all."),
-    episodes_per_task: int = typer.Option(INIT_STATES_PER_TASK, help="Episodes per task, one per init state."),
-    first_init: int = typer.Option(0, help="First init state index."),
-    num_envs: int = typer.Option(1, help="Simulator worker processes (one batched policy call across them)."),
+    episodes_per_task: Optional[int] = typer.Option(
+        None, help=f"Episodes per task, one per init state (default {INIT_STATES_PER_TASK}: all)."),
+    first_init: Optional[int] = typer.Option(None, help="First init state index (default 0)."),
+    num_envs: Optional[int] = typer.Option(None, help="Simulator worker processes (one batched policy call "
+                                           "across them; default 1)."),
     max_steps: Optional[int] = typer.Option(None, help="Policy steps per episode; default: the suite's limit."),
-    device: str = typer.Option("auto", callback=_device, help=f"{DEVICE_NAMES} (torchrun: cuda:LOCAL_RANK)."),
+    device: Optional[str] = typer.Option(None, callback=_device, help=f"{DEVICE_NAMES} (torchrun: "
+                                         "cuda:LOCAL_RANK)."),
     video: bool = typer.Option(False, help="Write an mp4 per episode (both cameras, step and outcome)."),
     mcap: bool = typer.Option(False, help="Write an MCAP per episode (cameras, actions, state, chunks)."),
     resume: bool = typer.Option(False, help="Continue the run in --out, skipping finished episodes."),
-    ensemble_k: float = typer.Option(ENSEMBLE_K, help="Temporal ensembling weights exp(-k i), i = 0 the oldest."),
+    ensemble_k: Optional[float] = typer.Option(None, help=f"Temporal ensembling weights exp(-k i), i = 0 the "
+                                               f"oldest (default {ENSEMBLE_K})."),
     image_weights: Optional[Path] = typer.Option(None, help="The checkpoint's image-encoder weights file, if it "
                                                  "moved since training (its recorded checksum is checked)."),
     text_encoder: Optional[str] = typer.Option(None, help="The checkpoint's text encoder (save_pretrained dir), "
@@ -365,11 +384,10 @@ def eval_(
     """Stage three: closed-loop LIBERO rollouts, success per task and suite mean (torchrun splits episodes)."""
     from evaluation.runner import EvalConfig, evaluate
 
-    evaluate(EvalConfig(
-        checkpoint=checkpoint, suite=suite, out=out, tasks=_ints(tasks), episodes_per_task=episodes_per_task,
-        first_init=first_init, num_envs=num_envs, max_steps=max_steps, device=device, video=video, mcap=mcap,
-        resume=resume, ensemble_k=ensemble_k, image_weights=image_weights, text_encoder=text_encoder,
-    ))
+    evaluate(EvalConfig(checkpoint=checkpoint, suite=suite, out=out, video=video, mcap=mcap, resume=resume, **_given(
+        tasks=_ints(tasks), episodes_per_task=episodes_per_task, first_init=first_init, num_envs=num_envs,
+        max_steps=max_steps, device=device, ensemble_k=ensemble_k, image_weights=image_weights,
+        text_encoder=text_encoder)))
 
 
 @app.command("select")
@@ -400,41 +418,51 @@ def select_(
 
 
 # ---- the embedded demo: `demo-data`, `demo-frames` -------------------------------------------------------
+# Options both demo commands take (one definition each; the values' defaults are the configs').
+_DEMO_SUITE = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite.")
+_DEMO_TASKS = typer.Option(None, help="Comma-separated task indices within the suite (default 0).")
+_DEMO_FIRST_INIT = typer.Option(None, help="First init state; episodes use consecutive init states (default 0).")
+_DEMO_WORKERS = typer.Option(None, help="Processes that split the init states (default 1).")
+
+
 @app.command("demo-data")
 def demo_data(
-    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
+    suite: str = _DEMO_SUITE,
     out: Path = typer.Option(..., help="Directory for the raw `<TASK_NAME>_demo.hdf5` files (one per task)."),
-    tasks: str = typer.Option("0", help="Comma-separated task indices within the suite."),
-    episodes: int = typer.Option(50, help="Init states tried per task; only successful episodes are kept."),
-    first_init: int = typer.Option(0, help="First init state; episodes use consecutive init states."),
-    workers: int = typer.Option(1, help="Processes that split the episodes."),
-    noise: float = typer.Option(0.0, help="Std of Gaussian noise on the executed position action (clean labels)."),
-    seed: int = typer.Option(0, help="Seed of the noise."),
-    steps_after_success: int = typer.Option(10, help="Steps recorded after success, so the release is shown."),
+    tasks: Optional[str] = _DEMO_TASKS,
+    episodes: Optional[int] = typer.Option(None, help="Init states tried per task; only successful episodes are "
+                                           "kept (default 50)."),
+    first_init: Optional[int] = _DEMO_FIRST_INIT,
+    workers: Optional[int] = _DEMO_WORKERS,
+    noise: Optional[float] = typer.Option(None, help="Std of Gaussian noise on the executed position action "
+                                          "(clean labels; default 0)."),
+    seed: Optional[int] = typer.Option(None, help="Seed of the noise (default 0)."),
+    steps_after_success: Optional[int] = typer.Option(None, help="Steps recorded after success, so the release "
+                                                      "is shown (default 10)."),
 ) -> None:
     """Record scripted-expert demonstrations in the simulator, in the raw LIBERO HDF5 layout."""
     from demos.record import DemoDataConfig, record_demos
 
-    record_demos(DemoDataConfig(suite=suite, out=out, tasks=_ints(tasks), episodes=episodes, first_init=first_init,
-                                workers=workers, noise=noise, seed=seed,
-                                steps_after_success=steps_after_success))
+    record_demos(DemoDataConfig(suite=suite, out=out, **_given(
+        tasks=_ints(tasks), episodes=episodes, first_init=first_init, workers=workers, noise=noise, seed=seed,
+        steps_after_success=steps_after_success)))
 
 
 @app.command("demo-frames")
 def demo_frames(
-    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
+    suite: str = _DEMO_SUITE,
     out: Path = typer.Option(..., help="Directory for the `<TASK_NAME>_frames.hdf5` files (one per task)."),
-    tasks: str = typer.Option("0", help="Comma-separated task indices within the suite."),
-    episodes: int = typer.Option(40, help="Init states per task."),
-    first_init: int = typer.Option(0, help="First init state; episodes use consecutive init states."),
-    stride: int = typer.Option(4, help="Render every n-th state of each expert run."),
-    workers: int = typer.Option(1, help="Processes that split the init states."),
+    tasks: Optional[str] = _DEMO_TASKS,
+    episodes: Optional[int] = typer.Option(None, help="Init states per task (default 40)."),
+    first_init: Optional[int] = _DEMO_FIRST_INIT,
+    stride: Optional[int] = typer.Option(None, help="Render every n-th state of each expert run (default 4)."),
+    workers: Optional[int] = _DEMO_WORKERS,
 ) -> None:
     """Render camera frames of the clean scripted expert (no demonstrations) for `worlddit pretrain-encoder`."""
     from demos.frames import DemoFramesConfig, record_frames
 
-    record_frames(DemoFramesConfig(suite=suite, out=out, tasks=_ints(tasks), episodes=episodes,
-                                   first_init=first_init, stride=stride, workers=workers))
+    record_frames(DemoFramesConfig(suite=suite, out=out, **_given(
+        tasks=_ints(tasks), episodes=episodes, first_init=first_init, stride=stride, workers=workers)))
 
 
 if __name__ == "__main__":  # torchrun -m cli ...
