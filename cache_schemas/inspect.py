@@ -22,6 +22,13 @@ def _human(n: float) -> str:
         n /= 1024
 
 
+def _bytes_per_frame(cache: Cache) -> dict[str, float]:
+    """Frame array -> its bytes on disk (data files and shard indexes, over every shard) per frame."""
+    frames = max(1, cache.manifest["counts"]["frames"])
+    return {name: sum(_bytes(cache.shard_dir(s) / name) for s in cache.shard_frames()) / frames
+            for name in cache.specs}
+
+
 def inspect_cache(root: Path) -> bool:
     """Print the summary; validate every chunk (crc32c) of every shard. True when the cache is valid."""
     try:
@@ -43,10 +50,18 @@ def inspect_cache(root: Path) -> bool:
         ("image encoder", f"{img['name']} [{img['source']}] D={img['token_dim']} {img['checksum'][:23]}"),
         ("text encoder", f"{txt['name']} [{txt['source']}] E={txt['dim']} {txt['checksum'][:23]}"),
         ("on disk", f"{_human(size)} ({_human(size / max(1, c['frames']))} per frame)"),
+        ("image tokens", f"{cache.token_dtype}"),
     ]
+
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
+    per_array = _bytes_per_frame(cache)
+    print("bytes per frame on disk:")
+    for name, n in per_array.items():
+        spec = cache.specs[name]
+        print(f"  {name:<28} {n:>10,.0f}  {spec.dtype}{', ' + spec.codec if spec.codec else ''}")
+    print(f"  {'total (frame arrays)':<28} {sum(per_array.values()):>10,.0f}")
     problems = cache.check_shards(deep=True, progress=lambda xs: progress(xs, desc="validating", unit="shard"))
     for p in problems:
         print(f"INVALID: {p}")

@@ -9,10 +9,12 @@ What a frame stores, and why:
   (`normalize_targets`): no loss, half of float16's bytes, and zstd roughly halves them again (pixels compress).
 - `image_tokens/<camera>` (F, T, D) float16, stored raw (float16 features barely compress, and raw chunks are
   read by the kernel straight into a batch); or, with `--token-dtype int8`, int8 plus
-  `image_token_scales/<camera>` (F, D + T) float16: per frame, each channel is first divided by its absmax over
-  the frame's tokens (real ViT features have a few channels far larger than the rest, which a per-token absmax
-  alone spends all 8 bits on), then each token by its absmax over the scaled channels (a few tokens have far
-  larger norms than the rest, which a per-channel absmax alone spends the bits on). `dequantize_tokens` inverts it.
+  `image_token_scales/<camera>` (F, D + T) float16, a scale per channel and one per token of each frame:
+  x[t, d] ~ q[t, d] * channel[d] * token[t]. Real ViT features have a few channels far larger than the rest
+  (a per-token absmax alone spends the 8 bits on them) and a few tokens with far larger norms (a per-channel
+  absmax alone spends the bits on those), so `quantize_tokens` first takes out each token's scale, measured
+  with every channel at equal weight (so the outlier channels do not decide it), then quantizes each channel
+  by its absmax over the frame's tokens. bench/int8_tokens.py measures the alternatives.
 - state and action arrays float32, as in version 1.
 Every chunk (one frame of one array) carries a crc32c of its stored bytes."""
 
@@ -100,12 +102,16 @@ def normalize_targets(pixels: torch.Tensor, preprocessing: dict) -> torch.Tensor
 
 
 def quantize_tokens(tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(F, T, D) float tokens -> (int8 (F, T, D), float16 scales (F, D + T): channel scales, then token scales)."""
+    """(F, T, D) float tokens -> (int8 (F, T, D), float16 scales (F, D + T): channel scales, then token scales).
+    A token's scale is its RMS over channels each first divided by its RMS over the frame's tokens; the
+    channel scales are the absmax over tokens of what remains, so every value fits the int8 range."""
+    tiny = torch.finfo(torch.float16).tiny
     x = tokens.float()
-    channel = x.abs().amax(dim=1).clamp_min(torch.finfo(torch.float16).tiny).half()  # (F, D)
-    y = x / channel.float()[:, None]
-    token = (y.abs().amax(dim=2) / INT8_MAX).clamp_min(torch.finfo(torch.float16).tiny).half()  # (F, T)
-    q = torch.round(y / token.float()[:, :, None]).clamp_(-INT8_MAX, INT8_MAX).to(torch.int8)
+    channel_rms = x.pow(2).mean(dim=1, keepdim=True).sqrt().clamp_min(tiny)  # (F, 1, D), only to weigh channels
+    token = (x / channel_rms).pow(2).mean(dim=2).sqrt().clamp_min(tiny).half()  # (F, T)
+    y = x / token.float()[:, :, None]
+    channel = (y.abs().amax(dim=1) / INT8_MAX).clamp_min(tiny).half()  # (F, D)
+    q = torch.round(y / channel.float()[:, None]).clamp_(-INT8_MAX, INT8_MAX).to(torch.int8)
     return q, torch.cat([channel, token], dim=1)
 
 

@@ -17,6 +17,7 @@ from typing import Any, Optional
 from common.errors import ConfigError
 
 SHUFFLE_MODES = ("window", "episode")
+PRELOAD_MODES = ("none", "host", "device", "auto")
 STATS_SOURCES = ("caches", "init")
 
 
@@ -58,6 +59,7 @@ class TrainConfig:
     shuffle: str = "window"               # window: global permutation; episode: episode-local buffer
     shuffle_episodes: int = 16            # episodes per buffer in episode mode
     workers: int = 4                      # loader threads per rank
+    preload: str = "none"                 # none | host | device | auto: the train split in memory (training/loader.py)
     val_batches: Optional[int] = 50       # None: the whole val split
     # bookkeeping
     log_every: int = 10
@@ -74,6 +76,8 @@ class TrainConfig:
         self.betas = tuple(self.betas)
         if self.shuffle not in SHUFFLE_MODES:
             raise ConfigError(f"shuffle {self.shuffle!r}: choose from {SHUFFLE_MODES}")
+        if self.preload not in PRELOAD_MODES:
+            raise ConfigError(f"preload {self.preload!r}: choose from {PRELOAD_MODES}")
         if self.stats not in STATS_SOURCES:
             raise ConfigError(f"stats {self.stats!r}: choose from {STATS_SOURCES}")
         if self.stats == "init" and self.init is None:
@@ -119,10 +123,11 @@ class TrainConfig:
 
 
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.
-RESUME_FIELDS = ("model", "stats", "batch_size", "global_batch", "grad_accum", "lr", "weight_decay", "betas",
-                 "warmup_epochs", "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb",
-                 "loss_reduction", "state_noise", "context_steps", "horizon", "pad_start", "rgb_patches", "shuffle",
-                 "shuffle_episodes", "seed", "epochs", "max_steps")
+# (global_batch is not one: the recorded grad_accum, batch_size and world size already fix the batch of a step.)
+RESUME_FIELDS = ("model", "stats", "batch_size", "grad_accum", "lr", "weight_decay", "betas", "warmup_epochs",
+                 "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb", "loss_reduction",
+                 "state_noise", "context_steps", "horizon", "pad_start", "rgb_patches", "shuffle", "shuffle_episodes",
+                 "seed", "epochs", "max_steps")
 
 PRESETS = {
     "tiny": TrainConfig(model="tiny", epochs=4, batch_size=4, lr=1e-3, warmup_steps=2, workers=0, log_every=1,

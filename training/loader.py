@@ -10,21 +10,33 @@ window mode: `workers` threads fill whole micro-batches; each window's frames ar
   by each of the C windows that hold it).
 episode mode: threads read whole episodes, one buffer of `shuffle_episodes` ahead (each frame read once per
   pass), and other threads cut the windows of the buffered episodes in the shuffled order, one copy per
-  window and array."""
+  window and array.
+preloaded (`--preload host|device`, `Preloaded`): the train split's stored frames are read once into one
+  tensor per array, in host memory or the training device's; each micro-batch of either mode is gathered from
+  them by index (no file I/O per step), the same windows in the same order as streaming, so the same weights.
+  Every rank holds the whole train split: window mode's global permutation gives every rank windows of any
+  episode, and episode mode deals the episodes anew each epoch, so a rank's share is not fixed."""
 
 from __future__ import annotations
 
+import os
+import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 from typing import Callable, Iterable, Iterator
 
+import numpy as np
 import torch
 
-from training.data import LOW_DIM, WindowBatches, WindowIndex, read_episode
+from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex, read_episode
 from training.order import DataOrder
 
 Batch = dict[str, torch.Tensor]
+# `auto` preloads where the train split takes at most this share of the free memory: the rest is the
+# network's and the optimizer's (device) or the page cache's and other processes' (host).
+AUTO_DEVICE_SHARE = 0.5
+AUTO_HOST_SHARE = 0.5
 
 
 def ordered_map(fn: Callable, items: Iterable, threads: int, ahead: int) -> Iterator:
@@ -52,16 +64,29 @@ def _chunks(windows, size: int) -> list:
     return [windows[i:i + size] for i in range(0, len(windows), size)]
 
 
-def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pin: bool = False
-                  ) -> Iterator[Batch]:
-    """This rank's micro-batches of `epoch`, beginning with micro-batch number `start` of the epoch."""
+def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pin: bool = False,
+                  preload: "Preloaded | None" = None) -> Iterator[Batch]:
+    """This rank's micro-batches of `epoch`, beginning with micro-batch number `start` of the epoch (gathered
+    from `preload` when given, else read from the caches)."""
     first = start * order.batch_size
     batches = WindowBatches(order.index, raw=True)
     if order.mode == "window":
         stream = order.window_stream(epoch)[first:]
-        yield from ordered_map(partial(batches.fill, pin=pin), _chunks(stream, order.batch_size), workers,
+        fill = partial(batches.fill, pin=pin) if preload is None else partial(preload.gather, pin=pin)
+        yield from ordered_map(fill, _chunks(stream, order.batch_size), workers, 2 * workers)
+        return
+    groups = _episode_groups_from(order, epoch, first)
+    if preload is not None:
+        stream = np.concatenate([windows for _, windows in groups]) if groups else np.zeros(0, np.int64)
+        yield from ordered_map(partial(preload.gather, pin=pin), _chunks(stream, order.batch_size), workers,
                                2 * workers)
         return
+    cuts = _episode_cuts(order.index, groups, order.batch_size, workers, order.shuffle_episodes)
+    yield from ordered_map(lambda job: batches.cut(*job, pin=pin), cuts, workers, 2 * workers)
+
+
+def _episode_groups_from(order: DataOrder, epoch: int, first: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Episode mode: the epoch's buffers from window position `first` on (whole buffers before it dropped)."""
     groups = []
     for eps, windows in order.episode_groups(epoch):
         if first >= len(windows):  # a whole buffer before the start position: never loaded
@@ -69,8 +94,91 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
             continue
         groups.append((eps, windows[first:]))
         first = 0
-    cuts = _episode_cuts(order.index, groups, order.batch_size, workers, order.shuffle_episodes)
-    yield from ordered_map(lambda job: batches.cut(*job, pin=pin), cuts, workers, 2 * workers)
+    return groups
+
+
+class Preloaded:
+    """The train split's stored frames, one tensor per array on `device` (host memory: the CPU), read once;
+    `gather(windows)` forms a micro-batch by index, equal to `WindowBatches(raw=True).fill(windows)`."""
+
+    def __init__(self, order: DataOrder, device: torch.device, workers: int = 0):
+        index, self.index, self.device = order.index, order.index, device
+        eps = order.episodes
+        lengths = index.episodes["length"][eps]
+        self.first = np.zeros(len(index.episodes["length"]), np.int64)  # episode row -> its frame 0 here
+        self.first[eps] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self.fields = index.frame_fields()
+        # one array at a time in host memory, then moved: a device preload never holds the split twice
+        self.store = {a: self._read(a, eps, lengths, workers).to(device) for a in self.fields}
+        text = np.stack([index.text_embeds(ep) for ep in range(len(self.first))])
+        self.text = torch.from_numpy(text).to(device)
+
+    def _read(self, a: str, eps: np.ndarray, lengths: np.ndarray, workers: int) -> torch.Tensor:
+        """Array `a` of episodes `eps`, back to back, read in `workers` threads."""
+        shape, dtype = self.fields[a]
+        host = torch.empty((int(lengths.sum()), *shape), dtype=dtype)
+        view = host.numpy()
+
+        def load(i: int) -> None:
+            lo, n = int(self.first[eps[i]]), int(lengths[i])
+            self.index.read(int(eps[i]), a, 0, n, out=view[lo:lo + n])
+        for _ in ordered_map(load, range(len(eps)), workers, 2 * workers):
+            pass
+        return host
+
+    @staticmethod
+    def nbytes(order: DataOrder) -> int:
+        """Bytes the train split's stored frames take in memory."""
+        frames = int(order.index.episodes["length"][order.episodes].sum())
+        return frames * sum(order.index.frame_bytes().values())
+
+    def gather(self, windows, pin: bool = False) -> Batch:
+        """The micro-batch of window ids `windows`, as stored, on this store's device (pinned when asked and
+        on the CPU, so that its copy to the GPU is asynchronous)."""
+        index, b = self.index, len(windows)
+        ep = index.window_episode[windows]
+        start = torch.from_numpy(self.first[ep] + index.window_start[windows]).to(self.device)
+        pin = pin and self.device.type == "cpu"
+        batch, targets = {}, [None, None]
+        for a, key, o, n in index.reads:
+            shape, dtype = self.fields[a]
+            rows = (start[:, None] + o + torch.arange(n, device=self.device)).reshape(-1)
+            out = torch.empty((b * n, *shape), dtype=dtype, pin_memory=pin, device=self.device)
+            x = torch.index_select(self.store[a], 0, rows, out=out).reshape(b, n, *shape)
+            if key in TARGET_HALVES:
+                targets[TARGET_HALVES[key]] = x[:, 0]
+            else:
+                batch[key] = x
+        batch["rgb_target"] = torch.cat(targets, dim=1)
+        batch["text_embeds"] = self.text[torch.from_numpy(ep).to(self.device)]
+        return batch
+
+
+def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, log=print) -> Preloaded | None:
+    """The `--preload` store for `mode` (none, host, device, or auto: device where the split fits
+    AUTO_DEVICE_SHARE of the GPU's free memory, else host where one copy per rank on this host (torchrun's
+    LOCAL_WORLD_SIZE) fits AUTO_HOST_SHARE of its available memory, else none), or None for none. Says what
+    it chose and its size."""
+    need = Preloaded.nbytes(order)
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", 1))
+    if mode == "auto":
+        host_free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        if device.type == "cuda" and need < AUTO_DEVICE_SHARE * torch.cuda.mem_get_info(device)[0]:
+            mode = "device"
+        elif need * local_world < AUTO_HOST_SHARE * host_free:
+            mode = "host"
+        else:
+            mode = "none"
+        log(f"[train] preload auto: {mode} (train split {need / 1e9:.2f} GB as stored, x{local_world} ranks "
+            f"on this host; {host_free / 1e9:.1f} GB host memory available)")
+    if mode == "none":
+        return None
+    start = time.perf_counter()
+    store = Preloaded(order, device if mode == "device" else torch.device("cpu"), workers)
+    log(f"[train] preload {mode}: train split {need / 1e9:.2f} GB read into "
+        f"{'device' if mode == 'device' else 'host'} memory in {time.perf_counter() - start:.1f} s "
+        f"(every rank holds its own copy)")
+    return store
 
 
 def _episode_cuts(index: WindowIndex, groups, batch_size: int, workers: int, buffer: int) -> Iterator:

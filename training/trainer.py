@@ -30,7 +30,7 @@ from training.checkpoint import (CheckpointError, latest_checkpoint, load_checke
                                  save_checkpoint)
 from training.config import RESUME_FIELDS, TrainConfig
 from training.data import Geometry, WindowIndex, encoder_key, open_caches, pooled_stats, task_instructions
-from training.loader import eval_batches, micro_batches
+from training.loader import eval_batches, micro_batches, preloaded
 from training.metrics_log import MetricsLog
 from training.optim import build_ema, build_optimizer, build_scheduler
 from training.order import DataOrder, noise_seed
@@ -68,6 +68,8 @@ class Trainer:
         self.index = WindowIndex(self.caches, Geometry(cfg.context_steps, cfg.horizon, cfg.pad_start))
         self.order = DataOrder(self.index, cfg.shuffle, cfg.batch_size, cfg.grad_accum, cfg.seed,
                                self.dist.rank, self.dist.world, cfg.shuffle_episodes)
+        self.preload = preloaded(cfg.preload, self.order, self.device, cfg.workers,
+                                 log=print if self.dist.main else lambda line: None)
         self.steps_per_epoch = self.order.steps_per_epoch
         self.total_steps = cfg.max_steps or math.ceil(cfg.epochs * self.steps_per_epoch)
         warmup = cfg.warmup_steps if cfg.warmup_steps is not None else round(cfg.warmup_epochs * self.steps_per_epoch)
@@ -167,7 +169,7 @@ class Trainer:
             f"depth {net.depth}, C={net.context_steps}, H={net.horizon}, {net.rgb_tokens} RGB tokens), {source}",
             f"[train] data     {', '.join(str(c.root) for c in self.caches)}: {train} train windows"
             f"{' (start-padded)' if cfg.pad_start else ''} over {len(self.order.episodes)} episodes, {val} val "
-            f"windows; shuffle {cfg.shuffle}, {cfg.workers} loader threads",
+            f"windows; shuffle {cfg.shuffle}, {cfg.workers} loader threads, preload {cfg.preload}",
             f"[train] batch    global batch {cfg.batch_size * cfg.grad_accum * self.dist.world} = {cfg.batch_size} "
             f"micro x {cfg.grad_accum} accumulation x {self.dist.world} world",
             f"[train] schedule {self.total_steps} steps ({self.steps_per_epoch} steps/epoch), lr {cfg.lr:g} with "
@@ -311,7 +313,8 @@ class Trainer:
             while self.step < self.total_steps and not stopped:
                 epoch, position = divmod(self.step, self.steps_per_epoch)
                 if batches is None or position == 0:
-                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin)
+                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin,
+                                            self.preload)
                 since.append(self.train_step(batches))
                 bar.update(1)
                 done = self.step == self.total_steps
