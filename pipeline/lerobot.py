@@ -172,14 +172,18 @@ class LeRobotSource:
                                  "tasks table") for name, _ in by_name]
         self.task_name_from = {name: how for name, how in by_name}
         order = sorted(kept, key=lambda e: (index[names[e.instruction][0]], e.index))
-        for e in order:  # before anything is written: a build never stops half-way for a missing file
-            needed = [("data", e.data_file), *((f"video of camera {cam}", f) for cam, (f, _, _) in e.videos.items())]
-            for what, file in needed:
-                if not (self.root / file).is_file():
-                    raise LeRobotFormatError(f"{self.root / file}: missing (episode {e.index}: {what})")
+        for e in order:
+            self._check_files(e)
         self._episodes = {e.key: e for e in order}
         self._refs = [EpisodeRef(index[names[e.instruction][0]], self.root.name, e.key) for e in order]
         self.suite = suite if suite in SUITES else None
+
+    def _check_files(self, e: _Episode) -> None:
+        """Before anything is written, so that a build never stops half-way for a file that is not there."""
+        needed = [("data", e.data_file), *((f"video of camera {cam}", f) for cam, (f, _, _) in e.videos.items())]
+        for what, file in needed:
+            if not (self.root / file).is_file():
+                raise LeRobotFormatError(f"{self.root / file}: missing (episode {e.index}: {what})")
 
     def describe(self) -> dict:
         return {"format": "lerobot", "version": self.version, "fps": self.fps,
