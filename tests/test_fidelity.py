@@ -29,6 +29,7 @@ from pipeline.libero_hdf5 import LiberoFile
 from test_model import CFG, make_batch, make_stats, randomized
 from test_train import cache_dir, edited_copy, tiny  # noqa: F401  (cache_dir is a fixture)
 from training import TrainConfig, Trainer, train
+from training.checkpoint import CheckpointError
 from training.data import Geometry, WindowBatches, WindowIndex, read_episode
 from training.loader import micro_batches
 
@@ -58,6 +59,12 @@ def test_the_trainer_steps_with_the_global_batch(cache_dir, tmp_path):
     trainer = Trainer(tiny(cache_dir, tmp_path / "run", batch_size=2, global_batch=6))
     assert trainer.cfg.grad_accum == trainer.order.grad_accum == 3
     assert trainer.order.steps_per_epoch == len(trainer.order.windows) // 6
+    # a run made with an explicit accumulation resumes under the global batch that means the same
+    train(tiny(cache_dir, tmp_path / "old", batch_size=2, grad_accum=3, max_steps=2, val_every=100))
+    resumed = Trainer(tiny(cache_dir, tmp_path / "old", batch_size=2, global_batch=6, max_steps=2, resume=True))
+    assert resumed.step == 2
+    with pytest.raises(CheckpointError, match="grad_accum: recorded 3, now 2"):
+        Trainer(tiny(cache_dir, tmp_path / "old", batch_size=2, global_batch=4, max_steps=2, resume=True))
 
 
 # ---- the dry run -----------------------------------------------------------------------------------------
@@ -211,11 +218,7 @@ def test_the_evaluators_first_context_is_a_start_padded_training_window(cache_di
     target = cache.frames(e, "rgb_target/primary", 7, 8)[0]  # still frame i + H
     np.testing.assert_array_equal(read["rgb_target"][0, :64], target)
     # the next padded window: [f0, f0, f1]
-    np.testing.assert_array_equal(read_window(padded, w + 1)["state_ee"][0], demo.ee_states[[0, 0, 1]])
-
-
-def read_window(index: WindowIndex, w: int) -> dict:
-    return WindowBatches(index).fill([w])
+    np.testing.assert_array_equal(batches.fill([w + 1])["state_ee"][0], demo.ee_states[[0, 0, 1]])
 
 
 def test_paper_presets_train_on_start_padded_windows(cache_dir, tmp_path):
