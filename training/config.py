@@ -17,6 +17,7 @@ from typing import Any, Optional
 from common.errors import ConfigError
 
 SHUFFLE_MODES = ("window", "episode")
+PRELOAD_MODES = ("none", "host", "device", "auto")
 STATS_SOURCES = ("caches", "init")
 
 
@@ -58,6 +59,7 @@ class TrainConfig:
     shuffle: str = "window"               # window: global permutation; episode: episode-local buffer
     shuffle_episodes: int = 16            # episodes per buffer in episode mode
     workers: int = 4                      # loader threads per rank
+    preload: str = "none"                 # none | host | device | auto: the train split in memory (training/loader.py)
     val_batches: Optional[int] = 50       # None: the whole val split
     # bookkeeping
     log_every: int = 10
@@ -74,6 +76,8 @@ class TrainConfig:
         self.betas = tuple(self.betas)
         if self.shuffle not in SHUFFLE_MODES:
             raise ConfigError(f"shuffle {self.shuffle!r}: choose from {SHUFFLE_MODES}")
+        if self.preload not in PRELOAD_MODES:
+            raise ConfigError(f"preload {self.preload!r}: choose from {PRELOAD_MODES}")
         if self.stats not in STATS_SOURCES:
             raise ConfigError(f"stats {self.stats!r}: choose from {STATS_SOURCES}")
         if self.stats == "init" and self.init is None:
