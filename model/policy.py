@@ -48,9 +48,6 @@ class WorldDiTPolicy(nn.Module):
             {k: Standardize(stats[k]["mean"], stats[k]["std"]) for k in NORMALIZED})
         self.net = WorldDiT(config)
 
-    def reset(self) -> None:
-        """No recurrent state (the evaluator keeps the observation history); kept for the LeRobot-style API."""
-
     def normalize_obs(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Raw obs -> network inputs: states standardized, everything cast to the network's dtype and device."""
         cfg, ref = self.config, self.net.text_proj.weight

@@ -39,17 +39,6 @@ LOSSES = ("loss", "loss_action", "loss_rgb")
 VAL_STREAM = 1  # noise stream of validation batches (training uses 0)
 
 
-class Objective(nn.Module):
-    """DDP synchronizes gradients of what runs through forward(): route the policy's loss through it."""
-
-    def __init__(self, policy: WorldDiTPolicy):
-        super().__init__()
-        self.policy = policy
-
-    def forward(self, batch: dict, generator: torch.Generator) -> dict:
-        return self.policy.compute_loss(batch, generator)
-
-
 class Trainer:
     def __init__(self, cfg: TrainConfig):
         self.dist = Dist.from_env()
@@ -92,10 +81,11 @@ class Trainer:
             self._restore(resume_from)
         if cfg.compile:
             self.policy.net.compile()
-        self.objective = Objective(self.policy)
+        # The loss runs through the policy's forward (= compute_loss), which is what DDP synchronizes.
+        self.objective = self.policy
         if self.dist.world > 1:
             self.objective = nn.parallel.DistributedDataParallel(
-                self.objective, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+                self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     # ---- setup ------------------------------------------------------------------------------------------
     def _build_policy(self, source: Optional[Path]) -> WorldDiTPolicy:
