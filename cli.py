@@ -274,8 +274,10 @@ def train(
                                     "demo (the CPU demo), tiny (tests, smoke runs)."),
     init: Optional[Path] = typer.Option(None, callback=_checkpoint,
                                         help="Checkpoint (or run folder) to fine-tune from (its weights)."),
-    stats: Optional[str] = typer.Option(None, help="Normalization statistics with --init: caches (those of the "
-                                        "caches trained on; default) | init (the --init checkpoint's)."),
+    stats: Optional[str] = typer.Option(
+        None, callback=_choice(lambda: __import__("training.config").config.STATS_SOURCES),
+        help="Normalization statistics with --init: caches (those of the caches trained on; default) | init (the "
+             "--init checkpoint's)."),
     resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
     epochs: Optional[float] = typer.Option(None, help="Epochs over the train split (default: the preset's)."),
     max_steps: Optional[int] = typer.Option(None, help="Optimizer steps; overrides --epochs."),
@@ -313,7 +315,8 @@ def train(
         None, "--pad-start/--no-pad-start", help="Also train on the C - 1 windows per episode whose context "
         "repeats the first frame, as the evaluator's first steps do (default: the preset's; paper presets on)."),
     loss_reduction: Optional[str] = typer.Option(
-        None, help="mean (over elements; default) | sum (per sample: the paper's squared norms, which weighs RGB "
+        None, callback=_choice(lambda: __import__("model.config").config.LOSS_REDUCTIONS),
+        help="mean (over elements; default) | sum (per sample: the paper's squared norms, which weighs RGB "
                    "about 2000x more against actions)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Build everything, open the caches, print the plan "
                                  "(network, windows, global batch, schedule, checkpoints) and exit: writes nothing."),
