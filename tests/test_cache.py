@@ -41,6 +41,13 @@ def built(raw_suite, tiny_encoders, tmp_path_factory):
     return out
 
 
+def error_line(result) -> str:
+    """The one line a refused command ends with (no traceback)."""
+    last = result.output.strip().splitlines()[-1]
+    assert last.startswith("worlddit: error: ") and "Traceback" not in result.output, result.output
+    return last
+
+
 def tree_bytes(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
@@ -188,8 +195,8 @@ def test_mismatched_configuration_refused_unless_overwrite(built, raw_suite, tin
     assert result.exit_code == 0 and "14 already complete" not in result.output
     assert "(5 already complete)" in result.output
     result = build(raw_suite, copy, tiny_encoders, "--drop-noops")
-    assert result.exit_code != 0 and "another configuration" in str(result.exception)
-    assert "options" in str(result.exception)
+    assert result.exit_code != 0 and "another configuration" in error_line(result)
+    assert "options.drop_noops: recorded False, now True" in error_line(result)
     result = build(raw_suite, copy, tiny_encoders, "--drop-noops", "--overwrite")
     assert result.exit_code == 0, result.output
     assert open_cache(copy).manifest["build"]["drop_noops"] is True
@@ -264,7 +271,7 @@ def test_bad_input_fails_clearly_and_leaves_no_complete_shard(case, tmp_path, ti
     _corrupt(bad, "demo_0", "", corrupt)
     result = build(raw, tmp_path / "c", tiny_encoders, "--episodes-per-shard", "1")
     assert result.exit_code != 0
-    text = str(result.exception)
+    text = error_line(result)
     assert bad.name in text and "demo_0" in text and message in text, text
     shards = tmp_path / "c" / "shards"
     complete = sorted(p.name for p in shards.glob("*.zarr")) if shards.exists() else []
@@ -279,7 +286,7 @@ def test_unreadable_file_fails_clearly(damage, tmp_path, tiny_encoders):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2] if damage == "truncated" else b"hello" * 100)
     result = build(raw, tmp_path / "c", tiny_encoders)
-    assert result.exit_code != 0 and path.name in str(result.exception)
+    assert result.exit_code != 0 and path.name in error_line(result)
 
 
 def test_random_weights_are_recorded_and_reproducible(raw_suite, tiny_encoders, tmp_path):
