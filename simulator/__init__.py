@@ -8,7 +8,7 @@ import multiprocessing
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before MuJoCo is first imported
-if multiprocessing.parent_process() is not None:
+if multiprocessing.current_process().name != "MainProcess":  # set before a spawned child imports anything
     # robosuite warns at import that it has no private macro file (harmless: the defaults are the protocol's);
     # the main process has said so once, its simulator workers need not repeat it.
     logging.getLogger("robosuite_logs").addFilter(lambda record: "macro" not in record.getMessage())
