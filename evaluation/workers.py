@@ -12,12 +12,19 @@ import contextlib
 import multiprocessing as mp
 import time
 from multiprocessing.connection import wait
-from typing import Callable, Iterable
+from typing import Callable, Iterable, TypedDict
 
 import numpy as np
 
-# Observation sent back to the runner: {"primary", "wrist": (H, W, 3) uint8 raw frames, "ee": (6,), "gripper": (2,)}
-Observation = dict
+
+class Observation(TypedDict):
+    """What a worker sends back per step: raw frames as rendered and the robot state."""
+
+    primary: np.ndarray  # (H, W, 3) uint8, agentview, in the protocol's image convention
+    wrist: np.ndarray  # (H, W, 3) uint8, eye-in-hand
+    ee: np.ndarray  # (6,) eef position + axis-angle
+    gripper: np.ndarray  # (2,) finger positions
+
 
 _UNSTABLE_WARNINGS = ("mjWARN_BADQACC", "mjWARN_BADQPOS", "mjWARN_BADQVEL")
 
