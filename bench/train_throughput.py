@@ -2,7 +2,9 @@
 encoding (the frozen MAE ViT-B/16, random weights, run on the raw frames inside each step, as Seer trains), same
 batch and device, as a ratio beside the ratio FLOP counts predict. (2) Loader-only windows/s in both shuffle modes,
 as bytes/s against the raw read bandwidth of the cache's shard files at the same parallelism (goal >= 80%), in
-the steady state and in the first epoch (which also verifies every frame's checksum). Ends with `RESULT {json}`.
+the steady state and in the first epoch (which also verifies every frame's checksum), and gathered from the
+train split preloaded in host memory (`--preload host`); beside them, the windows/s one GPU's step consumes at
+the paper preset (its FLOP per sample at a given share of a GPU's bf16 peak). Ends with `RESULT {json}`.
 
 The bench cache is written by stage one with a 0-block ViT of ViT-B/16's token layout and width (its tokens cost
 a patch embedding): loading and training speed depend on token shapes, not values. Its text encoder is the tiny
@@ -31,7 +33,7 @@ from pipeline.preprocess import preprocess_frames, rgb_targets
 from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders
 from training import TrainConfig, Trainer
-from training.loader import bytes_per_window, micro_batches
+from training.loader import Preloaded, bytes_per_window, micro_batches
 from training.order import DataOrder
 
 BENCH_VIT = "vit_embed768_patch16_224"
@@ -113,18 +115,23 @@ def flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float, float, float]:
-    """(windows/s of epoch 0, windows/s of epoch 1, bytes/window) of one mode's micro-batches, nothing else
-    done. Epoch 0 also verifies every frame's checksum and warms the recycled batch memory up, as any run's
-    first epoch does; epoch 1 is the steady state of the epochs after it."""
+def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float, float, float, float, float]:
+    """(windows/s of epoch 0, windows/s of epoch 1, bytes/window, preloaded windows/s, preload seconds) of one
+    mode's micro-batches, nothing else done. Epoch 0 also verifies every frame's checksum and warms the
+    recycled batch memory up, as any run's first epoch does; epoch 1 is the steady state of the epochs after
+    it. Preloaded: the same epoch-1 batches gathered from host memory."""
     order = DataOrder(index, mode, batch_size=batch_size, grad_accum=1, seed=0, shuffle_episodes=4)
-    rates = []
-    for epoch in (0, 1):
+
+    def rate(epoch: int, preload=None) -> float:
         start, n = time.perf_counter(), 0
-        for batch in micro_batches(order, epoch, 0, workers):
+        for batch in micro_batches(order, epoch, 0, workers, preload=preload):
             n += len(batch["actions"])
-        rates.append(n / (time.perf_counter() - start))
-    return rates[0], rates[1], bytes_per_window(index, mode)
+        return n / (time.perf_counter() - start)
+    rates = [rate(0), rate(1)]
+    start = time.perf_counter()
+    store = Preloaded(order, torch.device("cpu"), workers)
+    load_s = time.perf_counter() - start
+    return rates[0], rates[1], bytes_per_window(index, mode), rate(1, store), load_s
 
 
 def raw_read_rate(cache_dir: Path, readers: int, repeats: int = 3) -> float:
@@ -145,6 +152,14 @@ def raw_read_rate(cache_dir: Path, readers: int, repeats: int = 3) -> float:
     with ThreadPoolExecutor(readers) as pool:
         total = sum(pool.map(read, [files[i::readers] for i in range(readers)]))
     return total / (time.perf_counter() - start)
+
+
+def step_gflop_per_sample(trainer: Trainer, batch_size: int) -> float:
+    """FLOP of one training step (forward + backward) per sample of the trainer's network."""
+    batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
+    total = flops(lambda: trainer.policy.compute_loss(batch)["loss"].backward())
+    trainer.optimizer.zero_grad(set_to_none=True)
+    return total / batch_size / 1e9
 
 
 def training_rates(trainer: Trainer, raw: Path, args) -> dict:
@@ -173,8 +188,10 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
     out = {"raw_read_mb_per_s": round(raw_bps / 1e6, 1), "loader_workers": args.workers,
            "loader_batch_size": args.loader_batch_size}
     for mode in ("window", "episode"):
-        first, wps, bpw = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
+        first, wps, bpw, pre, load_s = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
         out |= {f"{mode}_windows_per_s": round(wps, 1), f"{mode}_bytes_per_window": int(bpw),
+                f"{mode}_preloaded_windows_per_s": round(pre, 1), f"{mode}_preloaded_over_streaming": round(pre / wps, 2),
+                f"{mode}_preload_seconds": round(load_s, 2),
                 f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3),
                 f"{mode}_first_epoch_windows_per_s": round(first, 1),
                 f"{mode}_first_epoch_of_raw_read": round(first * bpw / raw_bps, 3)}
@@ -191,12 +208,15 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="auto")
     p.add_argument("--part", choices=("all", "training", "loader"), default="all")
+    p.add_argument("--gpu-tflops", type=float, default=989.0, help="a GPU's dense bf16 peak (H100 SXM: 989)")
+    p.add_argument("--mfu", type=float, default=0.4, help="the share of that peak a training step reaches")
     args = p.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     try:
         cache_dir = make_cache(work, args.episodes, args.length)
         cfg = TrainConfig.preset("paper", caches=[cache_dir], out=work / "run", batch_size=args.batch_size,
-                                 grad_accum=1, workers=args.workers, device=args.device, shuffle_episodes=4)
+                                 grad_accum=1, global_batch=args.batch_size, workers=args.workers,
+                                 device=args.device, shuffle_episodes=4)
         trainer = Trainer(cfg)
         result = {"device": str(trainer.device) + (f" ({torch.cuda.get_device_name()})"
                                                    if trainer.device.type == "cuda" else ""),
@@ -205,6 +225,8 @@ def main() -> None:
             result |= training_rates(trainer, work / "raw", args)
         if args.part in ("all", "loader"):
             result |= loader_rates(trainer, cache_dir, args)
+            gflop = result.get("train_gflop_per_sample") or step_gflop_per_sample(trainer, args.batch_size)
+            result["paper_windows_per_s_per_gpu"] = round(args.mfu * args.gpu_tflops * 1e3 / gflop, 1)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     r = result
@@ -221,7 +243,14 @@ def main() -> None:
                       f"{r[f'{m}_bytes_per_window'] / 1e6:6.3f} MB/window  {r[f'{m}_mb_per_s']:8.1f} MB/s = "
                       f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%)"),
                      ("  first epoch (checksums)", f"{r[f'{m}_first_epoch_windows_per_s']:10.1f} windows/s  "
-                      f"= {r[f'{m}_first_epoch_of_raw_read']:6.1%} of raw")]
+                      f"= {r[f'{m}_first_epoch_of_raw_read']:6.1%} of raw"),
+                     ("  preloaded (host)", f"{r[f'{m}_preloaded_windows_per_s']:10.1f} windows/s  "
+                      f"= {r[f'{m}_preloaded_over_streaming']:.2f}x streaming (loaded in {r[f'{m}_preload_seconds']} s)")]
+        need = r.get("paper_windows_per_s_per_gpu")
+        if need:
+            rows += [("paper step consumes", f"{need:10.1f} windows/s per GPU at {args.mfu:.0%} of "
+                      f"{args.gpu_tflops:g} TFLOP/s ({r['window_bytes_per_window'] * need / 1e9:.2f} GB/s window "
+                      f"mode, {r['episode_bytes_per_window'] * need / 1e9:.2f} GB/s episode mode)")]
     for k, v in rows:
         print(f"  {k:<26} {v}")
     print("RESULT " + json.dumps(result))

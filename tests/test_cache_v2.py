@@ -125,8 +125,9 @@ def test_batches_are_decoded_on_the_device_into_the_contract(caches, tmp_path):
 
 
 # ---- training from memory ----------------------------------------------------------------------------
-def test_preloaded_batches_equal_streamed_ones(caches):
-    index = WindowIndex([open_cache(caches["int8"])], Geometry())
+@pytest.mark.parametrize("pad_start", [False, True])
+def test_preloaded_batches_equal_streamed_ones(caches, pad_start):
+    index = WindowIndex([open_cache(caches["int8"])], Geometry(pad_start=pad_start))
     for mode in ("window", "episode"):
         order = DataOrder(index, mode, batch_size=3, grad_accum=2, seed=5, shuffle_episodes=2)
         store = Preloaded(order, torch.device("cpu"), workers=2)
@@ -137,6 +138,10 @@ def test_preloaded_batches_equal_streamed_ones(caches):
             assert len(streamed) == len(gathered) == order.steps_per_epoch * 2 - start
             for a, b in zip(streamed, gathered):
                 assert set(a) == set(b) and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
+        # the GPU's path (by index on the store's device), here on the CPU store: the same batch
+        windows = order.window_stream(0)[:8] if mode == "window" else order.episode_groups(0)[0][1][:8]
+        a, b = WindowBatches(index, raw=True).fill(windows), store.index_gather(windows)
+        assert set(a) == set(b) and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
 
 
 @pytest.mark.parametrize("shuffle", ["window", "episode"])

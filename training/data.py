@@ -298,6 +298,19 @@ class WindowBatches:
                 repeat_first(slots[key], pad)
         return self._assemble(windows, pin, copy)
 
+    def take(self, windows: Sequence[int], frames: dict[str, np.ndarray], first: np.ndarray, pin: bool = False
+             ) -> dict[str, torch.Tensor]:
+        """The micro-batch of `windows` copied from arrays holding whole episodes back to back in memory
+        (`training.loader.Preloaded`), episode row ep's frame 0 at `first[ep]`: one slice copy per array and
+        window (numpy's, as in `cut`: a gather by index fanned out to torch's thread pool ran several times
+        slower on a loaded CPU)."""
+        def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
+            for a, key, o, n in self.index.reads:
+                lo, hi, pad = self.index.geometry.clamp(u + o, n)
+                np.copyto(slots[key][pad:], frames[a][first[ep] + lo:first[ep] + hi])
+                repeat_first(slots[key], pad)
+        return self._assemble(windows, pin, copy)
+
     def _assemble(self, windows: Sequence[int], pin: bool, copy_window) -> dict[str, torch.Tensor]:
         """A batch allocated whole; `copy_window(ep, u, slots)` writes window (ep, u)'s frames into its slots."""
         batch = self.empty(len(windows), pin)

@@ -99,7 +99,8 @@ def _episode_groups_from(order: DataOrder, epoch: int, first: int) -> list[tuple
 
 class Preloaded:
     """The train split's stored frames, one tensor per array on `device` (host memory: the CPU), read once;
-    `gather(windows)` forms a micro-batch by index, equal to `WindowBatches(raw=True).fill(windows)`."""
+    `gather(windows)` forms a micro-batch, equal to `WindowBatches(raw=True).fill(windows)`: on the CPU by
+    slice copies into a whole batch (pinned for CUDA), on a GPU by index on the GPU (`index_gather`)."""
 
     def __init__(self, order: DataOrder, device: torch.device, workers: int = 0):
         index, self.index, self.device = order.index, order.index, device
@@ -112,6 +113,8 @@ class Preloaded:
         self.store = {a: self._read(a, eps, lengths, workers).to(device) for a in self.fields}
         text = np.stack([index.text_embeds(ep) for ep in range(len(self.first))])
         self.text = torch.from_numpy(text).to(device)
+        self.batches = WindowBatches(index, raw=True)
+        self.host = {a: t.numpy() for a, t in self.store.items()} if device.type == "cpu" else None
 
     def _read(self, a: str, eps: np.ndarray, lengths: np.ndarray, workers: int) -> torch.Tensor:
         """Array `a` of episodes `eps`, back to back, read in `workers` threads."""
@@ -135,16 +138,22 @@ class Preloaded:
     def gather(self, windows, pin: bool = False) -> Batch:
         """The micro-batch of window ids `windows`, as stored, on this store's device (pinned when asked and
         on the CPU, so that its copy to the GPU is asynchronous)."""
+        if self.host is not None:
+            return self.batches.take(windows, self.host, self.first, pin)
+        return self.index_gather(windows)
+
+    def index_gather(self, windows) -> Batch:
+        """`gather` by index on the store's device: a few indexing kernels per batch, no copy per window."""
         index, b = self.index, len(windows)
         ep = index.window_episode[windows]
-        start = torch.from_numpy(self.first[ep] + index.window_start[windows]).to(self.device)
-        pin = pin and self.device.type == "cpu"
+        first = torch.from_numpy(self.first[ep]).to(self.device)[:, None]
+        u = torch.from_numpy(index.window_start[windows]).to(self.device)[:, None]
         batch, targets = {}, [None, None]
         for a, key, o, n in index.reads:
             shape, dtype = self.fields[a]
-            rows = (start[:, None] + o + torch.arange(n, device=self.device)).reshape(-1)
-            out = torch.empty((b * n, *shape), dtype=dtype, pin_memory=pin, device=self.device)
-            x = torch.index_select(self.store[a], 0, rows, out=out).reshape(b, n, *shape)
+            # frames before a start-padded window's episode are its first frame (Geometry.clamp)
+            rows = (first + (u + o + torch.arange(n, device=self.device)).clamp_min(0)).reshape(-1)
+            x = self.store[a].index_select(0, rows).reshape(b, n, *shape)
             if key in TARGET_HALVES:
                 targets[TARGET_HALVES[key]] = x[:, 0]
             else:
