@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.errors import ConfigError
 from evaluation.agent import Agent
 from evaluation.ensemble import TemporalEnsembler, binarize_gripper
 from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
@@ -136,11 +137,11 @@ def test_out_dir_guard(tmp_path):
     settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01}
     _check_out_dir(tmp_path, log, settings, resume=False)  # empty: fine
     log.append(_result(0, 0, True))
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(ConfigError, match="--resume"):
         _check_out_dir(tmp_path, log, settings, resume=False)
     (tmp_path / "eval_config.json").write_text(json.dumps(settings))
     _check_out_dir(tmp_path, log, settings, resume=True)
-    with pytest.raises(ValueError, match="max_steps"):
+    with pytest.raises(ConfigError, match="max_steps: recorded 220, now 6"):
         _check_out_dir(tmp_path, log, {**settings, "max_steps": 6}, resume=True)
 
 
