@@ -193,7 +193,8 @@ def test_agent_pads_history_batches_slots_and_ensembles():
     assert encoder.batches == [4, 4, 4, 4]  # both cameras of both slots, one call per step
     assert len(policy.calls) == 2  # replanned at steps 0 and 3, both slots in one call
     first, second = policy.calls
-    assert first["num_steps"] == 20 and first["primary_tokens"].shape == (2, 3, 197, 4)
+    assert first["num_steps"] is None  # the sampler takes the checkpoint's own flow steps
+    assert first["primary_tokens"].shape == (2, 3, 197, 4)
     assert first["state_ee"][0, :, 0].tolist() == [0, 0, 0]  # padded with the first frame
     assert second["state_ee"][0, :, 0].tolist() == [1, 2, 3]  # rolling window, current step last
     tokens = second["primary_tokens"][0, :, 0, 0]
