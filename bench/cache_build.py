@@ -1,6 +1,8 @@
-"""Benchmark: frames/s of the whole `worlddit cache` command against the bare encoder forward on the same
-frames, batch, dtype and device (goal: ratio >= 0.9, i.e. reading, preprocessing and writing hidden behind the
-encoder), and bytes per frame on disk. Ends with one `RESULT {json}` line."""
+"""Benchmark: frames/s of the `worlddit cache` command against the bare encoder forward on the same frames,
+batch, dtype and device (goal: steady-state ratio >= 0.9, i.e. reading, preprocessing and writing hidden behind
+the encoder), with the command's start-up (planning, loading the encoders, the first batch) timed apart from
+its steady state (first encoder batch done to last); what the CPU side sustains per core (reading +
+preprocessing, and writing, each timed where it runs); and bytes per frame on disk. Ends with `RESULT {json}`."""
 
 from __future__ import annotations
 
@@ -13,6 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import zarr
+
+import pipeline.shard_writer as shard_writer
 
 from pipeline.build import CacheConfig, build_cache
 from common.devices import resolve_device
@@ -42,14 +47,35 @@ def bare_encoder_fps(raw: Path, name: str, batch: int, device, dtype) -> tuple[f
     return len(images) / 2 / (time.perf_counter() - start), len(images) // 2
 
 
+class Timed:
+    """Wraps `owner.name` to add up the seconds spent in it (over all threads) and when it last returned."""
+
+    def __init__(self, owner, name: str):
+        self.owner, self.name, self.original = owner, name, getattr(owner, name)
+        self.seconds, self.calls, self.returns = 0.0, 0, []
+
+        def timed(*a, **k):
+            start = time.perf_counter()
+            out = self.original(*a, **k)
+            self.seconds += time.perf_counter() - start
+            self.calls += 1
+            self.returns.append(time.perf_counter())
+            return out
+        setattr(owner, name, timed)
+
+    def restore(self) -> None:
+        setattr(self.owner, self.name, self.original)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--encoder", default="vit_base_patch16_224.mae")
-    p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--length", type=int, default=48)
+    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--length", type=int, default=64)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--device", default="auto")
     p.add_argument("--dtype", default="auto")
+    p.add_argument("--token-dtype", default="float16")
     args = p.parse_args()
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
@@ -58,27 +84,47 @@ def main() -> None:
         raw = make_raw_suite(work / "raw", [[args.length] * args.episodes])
         text = save_tiny_encoders(work / "enc")["text"]
         bare_fps, frames = bare_encoder_fps(raw, args.encoder, args.batch_size, device, dtype)
-        cfg = CacheConfig(raw_dir=raw, suite="bench", out=work / "cache", image_encoder=args.encoder,
+        cfg = CacheConfig(raw_dir=raw, suite="custom", out=work / "cache", image_encoder=args.encoder,
                           text_encoder=str(text), random_weights=True, device=args.device, dtype=args.dtype,
-                          batch_size=args.batch_size, episodes_per_shard=args.episodes)
+                          batch_size=args.batch_size, episodes_per_shard=args.episodes, token_dtype=args.token_dtype)
+        batches = Timed(shard_writer, "_stored_tokens")  # called once per encoder batch, right after it
+        prepare = Timed(shard_writer, "_prepare")  # reading the raw frames is in _segments, before: see below
+        writes = Timed(zarr.Array, "__setitem__")
         start = time.perf_counter()
-        build_cache(cfg)
+        try:
+            build_cache(cfg)
+        finally:
+            for t in (batches, prepare, writes):
+                t.restore()
         whole = time.perf_counter() - start
         shard_bytes = sum(f.stat().st_size for f in (work / "cache" / "shards").rglob("*") if f.is_file())
         total_bytes = sum(f.stat().st_size for f in (work / "cache").rglob("*") if f.is_file())
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    cache_fps = frames / whole
+    first, last = batches.returns[0], batches.returns[-1]
+    steady_frames = frames - min(args.batch_size, frames)
+    steady_fps = steady_frames / (last - first) if steady_frames else float("nan")
     result = {"encoder": args.encoder, "device": str(device), "dtype": str(dtype).removeprefix("torch."),
-              "batch_size": args.batch_size, "frames": frames, "bare_encoder_frames_per_s": round(bare_fps, 2),
-              "cache_command_frames_per_s": round(cache_fps, 2), "ratio": round(cache_fps / bare_fps, 3),
+              "token_dtype": args.token_dtype, "batch_size": args.batch_size, "frames": frames,
+              "bare_encoder_frames_per_s": round(bare_fps, 2), "startup_s": round(first - start, 2),
+              "steady_frames_per_s": round(steady_fps, 2), "steady_ratio": round(steady_fps / bare_fps, 3),
+              "whole_command_frames_per_s": round(frames / whole, 2), "whole_ratio": round(frames / whole / bare_fps, 3),
+              "prepare_frames_per_s_per_core": round(frames / prepare.seconds, 1),
+              "write_frames_per_s_per_core": round(frames / writes.seconds, 1),
               "shard_bytes_per_frame": int(shard_bytes / frames), "cache_bytes_per_frame": int(total_bytes / frames)}
-    rows = [("bare encoder forward", f"{bare_fps:8.2f} frames/s"), ("whole cache command", f"{cache_fps:8.2f} frames/s"),
-            ("ratio (goal >= 0.9)", f"{cache_fps / bare_fps:8.3f}"),
+    r = result
+    rows = [("bare encoder forward", f"{bare_fps:8.2f} frames/s"),
+            ("command start-up", f"{r['startup_s']:8.2f} s (plan, encoders, first batch)"),
+            ("command steady state", f"{steady_fps:8.2f} frames/s"),
+            ("steady ratio (goal >= 0.9)", f"{r['steady_ratio']:8.3f}"),
+            ("whole command", f"{r['whole_command_frames_per_s']:8.2f} frames/s (ratio {r['whole_ratio']:.3f})"),
+            ("CPU: preprocess + targets", f"{r['prepare_frames_per_s_per_core']:8.1f} frames/s per core (both cameras)"),
+            ("CPU: writes (zstd, crc32c)", f"{r['write_frames_per_s_per_core']:8.1f} frames/s per core"),
             ("bytes per frame (shards)", f"{shard_bytes / frames:8.0f}")]
-    print(f"\ncache build, {args.encoder}, {device} {result['dtype']}, batch {args.batch_size}, {frames} frames")
+    print(f"\ncache build, {args.encoder}, {device} {result['dtype']}, tokens {args.token_dtype}, batch "
+          f"{args.batch_size}, {frames} frames")
     for k, v in rows:
-        print(f"  {k:<26} {v}")
+        print(f"  {k:<28} {v}")
     print("RESULT " + json.dumps(result))
 
 
