@@ -18,9 +18,8 @@ import torch
 import zarr
 
 import pipeline.shard_writer as shard_writer
-
-from pipeline.build import CacheConfig, build_cache
 from common.devices import resolve_device
+from pipeline.build import CacheConfig, build_cache
 from pipeline.encoders import load_image_encoder, resolve_dtype
 from pipeline.libero_hdf5 import LiberoFile, find_task_files
 from pipeline.preprocess import preprocess_frames
@@ -108,7 +107,8 @@ def main() -> None:
               "token_dtype": args.token_dtype, "batch_size": args.batch_size, "frames": frames,
               "bare_encoder_frames_per_s": round(bare_fps, 2), "startup_s": round(first - start, 2),
               "steady_frames_per_s": round(steady_fps, 2), "steady_ratio": round(steady_fps / bare_fps, 3),
-              "whole_command_frames_per_s": round(frames / whole, 2), "whole_ratio": round(frames / whole / bare_fps, 3),
+              "whole_command_frames_per_s": round(frames / whole, 2),
+              "whole_ratio": round(frames / whole / bare_fps, 3),
               "prepare_frames_per_s_per_core": round(frames / prepare.seconds, 1),
               "write_frames_per_s_per_core": round(frames / writes.seconds, 1),
               "shard_bytes_per_frame": int(shard_bytes / frames), "cache_bytes_per_frame": int(total_bytes / frames)}
@@ -118,7 +118,8 @@ def main() -> None:
             ("command steady state", f"{steady_fps:8.2f} frames/s"),
             ("steady ratio (goal >= 0.9)", f"{r['steady_ratio']:8.3f}"),
             ("whole command", f"{r['whole_command_frames_per_s']:8.2f} frames/s (ratio {r['whole_ratio']:.3f})"),
-            ("CPU: preprocess + targets", f"{r['prepare_frames_per_s_per_core']:8.1f} frames/s per core (both cameras)"),
+            ("CPU: preprocess + targets",
+             f"{r['prepare_frames_per_s_per_core']:8.1f} frames/s per core (both cameras)"),
             ("CPU: writes (zstd, crc32c)", f"{r['write_frames_per_s_per_core']:8.1f} frames/s per core"),
             ("bytes per frame (shards)", f"{shard_bytes / frames:8.0f}")]
     print(f"\ncache build, {args.encoder}, {device} {result['dtype']}, tokens {args.token_dtype}, batch "

@@ -34,7 +34,7 @@ from pipeline.build import CacheConfig, build_cache  # noqa: E402
 from pipeline.encoders import load_image_encoder  # noqa: E402
 from pipeline.libero_hdf5 import FRAMES_SUFFIX, read_frames_file  # noqa: E402
 from pipeline.preprocess import preprocess_frames, upright  # noqa: E402
-from pipeline.synthetic import make_raw_suite, synthetic_demo, write_task  # noqa: E402
+from pipeline.synthetic import synthetic_demo, write_task  # noqa: E402
 from pipeline.tiny_encoders import save_tiny_encoders  # noqa: E402
 
 # Frames without no-op filtering: libero_90 from the paper-scale estimate (about 574k), libero_spatial from
@@ -163,7 +163,8 @@ def token_compression(tokens: torch.Tensor) -> dict[str, float]:
     plain = np.mean([f.nbytes / len(zstd.compress(f.tobytes())) for f in frames])
     shuffled = np.mean([f.nbytes / len(zstd.compress(f.view(np.uint8).reshape(-1, 2).T.copy().tobytes()))
                         for f in frames])
-    return {"float16_tokens_zstd_ratio": round(float(plain), 3), "float16_tokens_shuffled_zstd_ratio": round(float(shuffled), 3)}
+    return {"float16_tokens_zstd_ratio": round(float(plain), 3),
+            "float16_tokens_shuffled_zstd_ratio": round(float(shuffled), 3)}
 
 
 def main() -> None:

@@ -190,7 +190,8 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
     for mode in ("window", "episode"):
         first, wps, bpw, pre, load_s = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
         out |= {f"{mode}_windows_per_s": round(wps, 1), f"{mode}_bytes_per_window": int(bpw),
-                f"{mode}_preloaded_windows_per_s": round(pre, 1), f"{mode}_preloaded_over_streaming": round(pre / wps, 2),
+                f"{mode}_preloaded_windows_per_s": round(pre, 1),
+                f"{mode}_preloaded_over_streaming": round(pre / wps, 2),
                 f"{mode}_preload_seconds": round(load_s, 2),
                 f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3),
                 f"{mode}_first_epoch_windows_per_s": round(first, 1),
@@ -245,7 +246,8 @@ def main() -> None:
                      ("  first epoch (checksums)", f"{r[f'{m}_first_epoch_windows_per_s']:10.1f} windows/s  "
                       f"= {r[f'{m}_first_epoch_of_raw_read']:6.1%} of raw"),
                      ("  preloaded (host)", f"{r[f'{m}_preloaded_windows_per_s']:10.1f} windows/s  "
-                      f"= {r[f'{m}_preloaded_over_streaming']:.2f}x streaming (loaded in {r[f'{m}_preload_seconds']} s)")]
+                      f"= {r[f'{m}_preloaded_over_streaming']:.2f}x streaming "
+                      f"(loaded in {r[f'{m}_preload_seconds']} s)")]
         need = r.get("paper_windows_per_s_per_gpu")
         if need:
             rows += [("paper step consumes", f"{need:10.1f} windows/s per GPU at {args.mfu:.0%} of "

@@ -5,10 +5,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from common.progress import progress
-
 from cache_schemas.reader import Cache
 from cache_schemas.validate import CacheError
+from common.progress import progress
 
 
 def _bytes(root: Path) -> int:

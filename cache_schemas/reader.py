@@ -12,7 +12,6 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 from cache_schemas import v1, v2

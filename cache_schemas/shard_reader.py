@@ -197,7 +197,7 @@ class FrameArray:
                     offsets, lengths = index[first:first + count, 0], index[first:first + count, 1]
                     if (offsets == _MISSING).any() or (not self.compressed and (lengths != step).any()):
                         raise CacheError(f"{self.path}: frames {f}..{f + count - 1} missing or of the wrong size")
-                    for i, offset, length in zip(rows, offsets.tolist(), lengths.tolist()):
+                    for i, offset, length in zip(rows, offsets.tolist(), lengths.tolist(), strict=True):
                         if self.compressed:
                             self._decompress(fd, offset, length, flat[i], start + i)
                         else:

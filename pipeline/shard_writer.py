@@ -97,7 +97,7 @@ def _stored_tokens(tokens: torch.Tensor, token_dtype: str) -> dict[str, np.ndarr
     numpy; cast or quantized on the encoder's device, so less crosses to the host."""
     b = len(tokens) // 2
     out = {}
-    for camera, x in zip(v1.CAMERAS, (tokens[:b], tokens[b:])):
+    for camera, x in zip(v1.CAMERAS, (tokens[:b], tokens[b:]), strict=True):
         name = f"image_tokens/{camera}"
         if token_dtype == "int8":
             q, scales = v2.quantize_tokens(x)

@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import cache_args
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from cache_schemas import CacheError, open_cache, v2
 from cli import app
-from conftest import cache_args
 from pipeline.build import CacheConfig, DiskSpaceError, build_cache
 from pipeline.encoders import load_image_encoder
 from pipeline.libero_hdf5 import LiberoFile
@@ -136,7 +136,7 @@ def test_preloaded_batches_equal_streamed_ones(caches, pad_start):
             streamed = list(micro_batches(order, 1, start, workers=2))
             gathered = list(micro_batches(order, 1, start, workers=2, preload=store))
             assert len(streamed) == len(gathered) == order.steps_per_epoch * 2 - start
-            for a, b in zip(streamed, gathered):
+            for a, b in zip(streamed, gathered, strict=True):
                 assert set(a) == set(b) and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
         # the GPU's path (by index on the store's device), here on the CPU store: the same batch
         windows = order.window_stream(0)[:8] if mode == "window" else order.episode_groups(0)[0][1][:8]
