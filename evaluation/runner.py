@@ -6,9 +6,7 @@ from a config: the episode plan and its split across torchrun ranks, checkpoint 
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from collections import deque
 from datetime import timedelta
@@ -18,7 +16,9 @@ from typing import Callable, Optional
 
 import torch
 
+from common.distributed import Dist
 from common.errors import ConfigError, UserError
+from common.files import atomic_write_text, sha256_file
 from common.records import describe_differences
 from evaluation.agent import Agent
 from evaluation.recording import open_recorders
@@ -148,7 +148,8 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     from pipeline.encoders import load_encoders
     from simulator import list_tasks
 
-    rank, world_size = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    dist = Dist.from_env()
+    rank, world_size = dist.rank, dist.world
     if world_size > 1:  # only for barriers; ranks may finish hours apart
         torch.distributed.init_process_group("gloo", timeout=timedelta(hours=24))
     out = Path(config.out)
@@ -217,19 +218,11 @@ def _settings(config: EvalConfig) -> dict:
         raise ConfigError("--num-envs and --max-steps must be >= 1")
     settings = {k: v for k, v in asdict(config).items() if k != "reply_timeout_s"}
     settings["checkpoint"] = str(Path(config.checkpoint).resolve())
-    settings["weights_sha256"] = _sha256(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
+    settings["weights_sha256"] = sha256_file(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
     settings["out"] = str(config.out)
     settings["image_weights"] = config.image_weights and str(config.image_weights)
     settings["max_steps"] = config.max_steps or MAX_POLICY_STEPS[config.suite]
     return settings
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 24):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _select_tasks(tasks: list, indices: Optional[list[int]]) -> list:
@@ -263,9 +256,7 @@ def _barrier(world_size: int) -> None:
 
 def _write_json(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 class _Progress:

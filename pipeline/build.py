@@ -3,11 +3,10 @@ tables, text embeddings, statistics and manifest last. Re-running the same comma
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +22,7 @@ from common.records import describe_differences
 from pipeline import encoders as enc
 from pipeline.plan import EpisodePlan, plan_cache
 from pipeline.preprocess import preprocessing_constants
-from pipeline.shard_writer import shard_is_complete, write_shard
+from pipeline.shard_writer import shard_is_complete
 from pipeline.sources import source_of
 from pipeline.windows import window_constants, window_starts
 

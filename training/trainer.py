@@ -9,9 +9,8 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -29,7 +28,7 @@ from model.policy import WorldDiTPolicy
 from training.checkpoint import (CheckpointError, latest_checkpoint, load_checked, load_train_state,
                                  save_checkpoint)
 from training.config import RESUME_FIELDS, TrainConfig
-from training.data import Geometry, WindowIndex, encoder_key, open_caches, pooled_stats, task_instructions
+from training.data import Geometry, WindowIndex, open_caches, pooled_stats, task_instructions
 from training.loader import eval_batches, micro_batches, preloaded
 from training.metrics_log import MetricsLog
 from training.optim import build_ema, build_optimizer, build_scheduler
