@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from common.errors import ConfigError
+from common.window import CONTEXT_STEPS, HORIZON
+
 # How a flow-matching term reduces its squared errors: "mean" over all elements (each term's scale independent
 # of its size), or "sum" per sample then mean over the batch (the paper's squared norms ||v - u||^2).
 LOSS_REDUCTIONS = ("mean", "sum")
@@ -23,8 +26,8 @@ class WorldDiTConfig:
     mlp_ratio: float = 4.0
     num_registers: int = 4
     # window
-    context_steps: int = 3            # C
-    horizon: int = 7                  # H: action chunk length
+    context_steps: int = CONTEXT_STEPS  # C
+    horizon: int = HORIZON              # H: action chunk length
     action_dim: int = 7
     # world objective (RGB patches of both cameras at step i + H)
     rgb_patches_per_camera: int = 64
@@ -86,7 +89,8 @@ class WorldDiTConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
-            raise ValueError(f"unknown WorldDiTConfig fields: {sorted(unknown)}")
+            raise ConfigError(f"unknown WorldDiTConfig fields {sorted(unknown)}: written by another version of this "
+                              f"code")
         return cls(**data)
 
 

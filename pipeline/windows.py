@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-CONTEXT_STEPS = 3
-HORIZON = 7
+from common.window import CONTEXT_STEPS, HORIZON
 
 
 def window_span(context_steps: int = CONTEXT_STEPS, horizon: int = HORIZON) -> int:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from common.errors import ConfigError
+from common.window import CONTEXT_STEPS, HORIZON
 
 SHUFFLE_MODES = ("window", "episode")
 PRELOAD_MODES = ("none", "host", "device", "auto")
@@ -51,8 +52,8 @@ class TrainConfig:
     w_rgb: float = 0.001
     loss_reduction: str = "mean"          # model.config.LOSS_REDUCTIONS: mean over elements | the paper's norms
     state_noise: float = 0.0              # std of noise on the standardized state inputs (model.config)
-    context_steps: int = 3
-    horizon: int = 7
+    context_steps: int = CONTEXT_STEPS    # C: observation steps per window (common/window.py)
+    horizon: int = HORIZON                # H: action chunk length
     pad_start: bool = False               # also the C - 1 windows per episode with the evaluator's padded contexts
     rgb_patches: Optional[int] = None     # RGB patches per camera predicted, a sub-grid of the cached 64 (None: all)
     # data
@@ -118,8 +119,11 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
+        """The config a run recorded; a field this code does not know means another version wrote it."""
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ConfigError(f"unknown TrainConfig fields {unknown}: written by another version of this code")
+        return cls(**data)
 
 
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from cache_schemas import Cache, CacheError, open_cache, v2
+from common.window import CONTEXT_STEPS, HORIZON
 
 NORMALIZED_STATS = ("action", "state_ee", "state_gripper", "state_joint")
 # Small arrays: a Zarr read costs ~1-2 ms whatever its size, so window mode reads them once per episode and
@@ -30,8 +31,8 @@ class Geometry:
     the episode, its missing frames read as the episode's first: the contexts the evaluator builds at an
     episode's first steps ([f0, f0, f0] at step 0), with actions a_0 .. and the RGB target still at i + H.
     The episode's end is not padded: every action chunk and RGB target is a recorded one."""
-    context_steps: int = 3
-    horizon: int = 7
+    context_steps: int = CONTEXT_STEPS
+    horizon: int = HORIZON
     pad_start: bool = False
 
     @property
