@@ -33,7 +33,7 @@ class _Episode:
         for key, value in entry.items():
             history = self.history[key]
             # At the first step there are no earlier frames: pad the history by repeating the first one.
-            # (Training uses full windows only, so steps 0 and 1 are the only padded contexts the policy sees.)
+            # (Start-padded training windows, training.data.Geometry.pad_start, hold these same contexts.)
             for _ in range(history.maxlen if not history else 1):
                 history.append(value)
 
