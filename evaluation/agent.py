@@ -15,17 +15,18 @@ import torch
 
 from evaluation.ensemble import TemporalEnsembler, binarize_gripper
 from evaluation.workers import Observation
+from model.batch import CAMERAS, PRIMARY_TOKENS, STATE_EE, STATE_GRIPPER, STATES, TEXT_EMBEDS, WRIST_TOKENS
 from pipeline.preprocess import preprocess_frames
 from simulator.protocol import ENSEMBLE_K, EXECUTED_ACTIONS, IMAGE_CONVENTION
 
 VIEWS = ("primary", "wrist")
-_OBS_KEYS = ("primary_tokens", "wrist_tokens", "state_ee", "state_gripper")
+_HISTORY_KEYS = (*CAMERAS, *STATES)  # the per-step inputs kept for the last C steps
 
 
 class _Episode:
     def __init__(self, text_embeds: torch.Tensor, context_steps: int, ensemble_k: float):
         self.text_embeds = text_embeds
-        self.history = {key: deque(maxlen=context_steps) for key in _OBS_KEYS}
+        self.history = {key: deque(maxlen=context_steps) for key in _HISTORY_KEYS}
         self.ensembler = TemporalEnsembler(ensemble_k)
         self.step = 0
 
@@ -66,9 +67,9 @@ class Agent:
         tokens = tokens.view(len(observations), len(VIEWS), *tokens.shape[1:])
         for (slot, obs), slot_tokens in zip(observations.items(), tokens):
             self._episodes[slot].push({
-                "primary_tokens": slot_tokens[0], "wrist_tokens": slot_tokens[1],
-                "state_ee": torch.as_tensor(obs["ee"], dtype=torch.float32, device=self.device),
-                "state_gripper": torch.as_tensor(obs["gripper"], dtype=torch.float32, device=self.device),
+                PRIMARY_TOKENS: slot_tokens[0], WRIST_TOKENS: slot_tokens[1],
+                STATE_EE: torch.as_tensor(obs["ee"], dtype=torch.float32, device=self.device),
+                STATE_GRIPPER: torch.as_tensor(obs["gripper"], dtype=torch.float32, device=self.device),
             })
 
     @torch.inference_mode()
@@ -87,7 +88,7 @@ class Agent:
 
     def _predict(self, slots: list[int]) -> np.ndarray:
         episodes = [self._episodes[s] for s in slots]
-        obs = {key: torch.stack([torch.stack(list(e.history[key])) for e in episodes]) for key in _OBS_KEYS}
-        obs["text_embeds"] = torch.stack([e.text_embeds for e in episodes])
+        obs = {key: torch.stack([torch.stack(list(e.history[key])) for e in episodes]) for key in _HISTORY_KEYS}
+        obs[TEXT_EMBEDS] = torch.stack([e.text_embeds for e in episodes])
         chunks = self.policy.predict_action_chunk(obs, generator=self.generator)  # the checkpoint's flow steps
         return chunks.float().cpu().numpy()

@@ -6,6 +6,7 @@ from typing import Callable, Optional
 
 import torch
 
+from .batch import STATE_EE
 from .worlddit import WorldDiT
 
 Velocity = Callable[[torch.Tensor, int], torch.Tensor]  # (x at tau = i / num_steps, step i) -> v
@@ -36,7 +37,8 @@ def squared_error(v: torch.Tensor, target: torch.Tensor, reduction: str) -> torc
 
 
 def flow_matching_loss(net: WorldDiT, obs: dict[str, torch.Tensor], actions: torch.Tensor,
-                       rgb_target: Optional[torch.Tensor], generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
+                       rgb_target: Optional[torch.Tensor],
+                       generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
     """Normalized actions (B, H, 7) and RGB targets (B, 128, 768), each with its own tau.
     Returns {"loss": w_action * L_action + w_rgb * L_rgb, "loss_action", "loss_rgb"} (L_rgb = 0 without RGB),
     each L reduced as config.loss_reduction says."""
@@ -74,7 +76,7 @@ def sample_actions(net: WorldDiT, obs: dict[str, torch.Tensor], num_steps: int,
     The encoders run once per control step. use_cache: the context K/V, and the time conditioning of the whole
     schedule, are computed once and reused by every Euler step; False runs the DiT over the whole sequence
     each step (the reference the cache is tested against)."""
-    like = obs["state_ee"]
+    like = obs[STATE_EE]
     batch = like.shape[0]
     x0 = draw(torch.randn, (batch, net.config.horizon, net.config.action_dim), like, generator)
     taus = euler_taus(num_steps, like)

@@ -71,8 +71,8 @@ def load_policy(directory: Union[str, Path], device: str = "cpu") -> tuple[World
     directory = Path(directory)
     meta = json.loads((directory / CONFIG).read_text())
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise CheckpointFormatError(f"{directory / CONFIG}: format {meta.get('format')!r} version {meta.get('version')!r}; "
-                         f"this code reads {FORMAT!r} version {VERSION}")
+        raise CheckpointFormatError(f"{directory / CONFIG}: format {meta.get('format')!r} version "
+                                    f"{meta.get('version')!r}; this code reads {FORMAT!r} version {VERSION}")
     policy = WorldDiTPolicy(WorldDiTConfig.from_dict(meta["model"]), meta["stats"])
     policy.load_state_dict(load_file(str(directory / WEIGHTS), device="cpu"))
     return policy.to(device).eval(), meta

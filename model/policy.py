@@ -14,10 +14,10 @@ from torch import nn
 
 from .config import WorldDiTConfig
 from .flow import draw, flow_matching_loss, sample_actions
-from .worlddit import CAMERAS, WorldDiT
+from .batch import ACTIONS, CAMERAS, RGB_TARGET, STATE_EE, STATES, TEXT_EMBEDS
+from .worlddit import WorldDiT
 
 STD_FLOOR = 1e-2  # a (near-)constant dimension would otherwise blow up to huge normalized values
-STATES = ("state_ee", "state_gripper")
 NORMALIZED = ("action", *STATES)
 
 
@@ -55,7 +55,7 @@ class WorldDiTPolicy(nn.Module):
             if tuple(obs[name].shape[-2:]) != (1 + cfg.num_patches, cfg.token_dim):
                 raise ValueError(f"{name} has shape {tuple(obs[name].shape)}; the config expects "
                                  f"(B, C, {1 + cfg.num_patches}, {cfg.token_dim}) (num_patches, token_dim)")
-        out = {name: obs[name].to(ref) for name in (*CAMERAS, "text_embeds")}
+        out = {name: obs[name].to(ref) for name in (*CAMERAS, TEXT_EMBEDS)}
         for name in STATES:
             out[name] = self.normalizers[name](obs[name]).to(ref)
         return out
@@ -68,9 +68,9 @@ class WorldDiTPolicy(nn.Module):
             for name in STATES:
                 obs[name] = obs[name] + self.config.state_noise * draw(torch.randn, obs[name].shape, obs[name],
                                                                        generator)
-        ref = obs["state_ee"]
-        actions = self.normalizers["action"](batch["actions"]).to(ref)
-        rgb = batch["rgb_target"].to(ref) if self.config.use_rgb else None
+        ref = obs[STATE_EE]
+        actions = self.normalizers["action"](batch[ACTIONS]).to(ref)
+        rgb = batch[RGB_TARGET].to(ref) if self.config.use_rgb else None
         return flow_matching_loss(self.net, obs, actions, rgb, generator)
 
     def forward(self, batch: dict[str, torch.Tensor],

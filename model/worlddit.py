@@ -18,9 +18,8 @@ from torch import nn
 from .config import WorldDiTConfig
 from .dit import KV, DiTBlock, FinalLayer, TimestepEmbedder
 from .resampler import PerceiverResampler
+from .batch import CAMERAS, STATE_EE, STATE_GRIPPER, TEXT_EMBEDS
 from .state_encoder import StateEncoder
-
-CAMERAS = ("primary_tokens", "wrist_tokens")
 
 
 @dataclass
@@ -95,9 +94,9 @@ class WorldDiT(nn.Module):
         latents = self.resampler(tokens[..., 1:, :].flatten(0, 2)).unflatten(0, (b, 2, c))  # (B, 2, C, K, D)
         cams = torch.cat([self.cls_proj(tokens[..., :1, :]), self.latent_proj(latents)], dim=3)
         cams = cams + self.slot_embed + self.camera_embed[:, None]                    # (B, 2, C, 1 + K, H)
-        state = self.state_encoder(obs["state_ee"], obs["state_gripper"])[:, :, None]  # (B, C, 1, H)
+        state = self.state_encoder(obs[STATE_EE], obs[STATE_GRIPPER])[:, :, None]  # (B, C, 1, H)
         steps = torch.cat([state, cams[:, 0], cams[:, 1]], dim=2) + self.step_embed[:c]  # (B, C, 15, H)
-        text = self.text_proj(obs["text_embeds"])[:, None]                              # (B, 1, H)
+        text = self.text_proj(obs[TEXT_EMBEDS])[:, None]                              # (B, 1, H)
         return torch.cat([self.registers.expand(b, -1, -1), text, steps.flatten(1, 2)], dim=1)
 
     def action_tokens(self, x_action: torch.Tensor) -> torch.Tensor:

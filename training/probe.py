@@ -20,13 +20,12 @@ import numpy as np
 import torch
 
 from common.errors import ConfigError
-from model.policy import STATES
-from model.worlddit import CAMERAS
+from model.batch import ACTIONS, OBSERVATION, PRIMARY_TOKENS, STATES, WRIST_TOKENS
 from training.checkpoint import load_checked
 from training.data import Geometry, WindowBatches, WindowIndex, open_caches
 
-OBS_KEYS = (*CAMERAS, "text_embeds", *STATES)
-GROUPS = {"primary camera": (CAMERAS[0],), "wrist camera": (CAMERAS[1],), "state": STATES, "all inputs": OBS_KEYS}
+GROUPS = {"primary camera": (PRIMARY_TOKENS,), "wrist camera": (WRIST_TOKENS,), "state": STATES,
+          "all inputs": OBSERVATION}
 
 
 def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], seed: int = 0,
@@ -45,12 +44,12 @@ def input_sensitivity(policy, batches: WindowBatches, windows: Sequence[int], se
         mine = list(range(lo, min(lo + batch_size, len(windows))))
         batch = batches.fill([windows[j] for j in mine])
         partner = batches.fill([windows[pair[j]] for j in mine])
-        obs = {k: batch[k] for k in OBS_KEYS}
+        obs = {k: batch[k] for k in OBSERVATION}
         base = predict(obs)
         for group, keys in GROUPS.items():
             swapped = {k: (partner[k] if k in keys else v) for k, v in obs.items()}
             moved[group] += (predict(swapped) - base).abs().sum().item()
-        label_gap += (partner["actions"][..., :3] - batch["actions"][..., :3]).abs().sum().item()
+        label_gap += (partner[ACTIONS][..., :3] - batch[ACTIONS][..., :3]).abs().sum().item()
     if label_gap == 0:
         raise ConfigError("the paired windows have identical action labels: nothing to compare against")
     return {g: m / label_gap for g, m in moved.items()}
