@@ -1,8 +1,9 @@
 """Benchmark: frames/s of the `worlddit cache` command against the bare encoder forward on the same frames,
 batch, dtype and device (goal: steady-state ratio >= 0.9, i.e. reading, preprocessing and writing hidden behind
 the encoder), with the command's start-up (planning, loading the encoders, the first batch) timed apart from
-its steady state (first encoder batch done to last); what the CPU side sustains per core (reading +
-preprocessing, and writing, each timed where it runs); and bytes per frame on disk. Ends with `RESULT {json}`."""
+its steady state (first encoder batch done to last); what the CPU side sustains per core (preprocessing and
+RGB-target pixels, and writing, each timed where it runs; reading the HDF5 files is not included); and bytes
+per frame on disk. Ends with `RESULT {json}`."""
 
 from __future__ import annotations
 
@@ -103,9 +104,10 @@ def main() -> None:
     first, last = batches.returns[0], batches.returns[-1]
     steady_frames = frames - min(args.batch_size, frames)
     steady_fps = steady_frames / (last - first) if steady_frames else float("nan")
+    startup = first - start - min(args.batch_size, frames) / steady_fps  # the first batch at the steady pace
     result = {"encoder": args.encoder, "device": str(device), "dtype": str(dtype).removeprefix("torch."),
               "token_dtype": args.token_dtype, "batch_size": args.batch_size, "frames": frames,
-              "bare_encoder_frames_per_s": round(bare_fps, 2), "startup_s": round(first - start, 2),
+              "bare_encoder_frames_per_s": round(bare_fps, 2), "startup_s": round(startup, 2),
               "steady_frames_per_s": round(steady_fps, 2), "steady_ratio": round(steady_fps / bare_fps, 3),
               "whole_command_frames_per_s": round(frames / whole, 2),
               "whole_ratio": round(frames / whole / bare_fps, 3),
@@ -114,7 +116,7 @@ def main() -> None:
               "shard_bytes_per_frame": int(shard_bytes / frames), "cache_bytes_per_frame": int(total_bytes / frames)}
     r = result
     rows = [("bare encoder forward", f"{bare_fps:8.2f} frames/s"),
-            ("command start-up", f"{r['startup_s']:8.2f} s (plan, encoders, first batch)"),
+            ("command start-up", f"{r['startup_s']:8.2f} s (plan, encoders; first batch's excess over steady)"),
             ("command steady state", f"{steady_fps:8.2f} frames/s"),
             ("steady ratio (goal >= 0.9)", f"{r['steady_ratio']:8.3f}"),
             ("whole command", f"{r['whole_command_frames_per_s']:8.2f} frames/s (ratio {r['whole_ratio']:.3f})"),
