@@ -4,9 +4,9 @@ through `worlddit eval`, writing every output; then the resume path and the cras
 from __future__ import annotations
 
 import json
-from pathlib import Path
 import os
 import shutil
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -16,6 +16,7 @@ import torch  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from cli import app  # noqa: E402
+from common.errors import ConfigError  # noqa: E402
 from evaluation.runner import EvalConfig, evaluate  # noqa: E402
 from evaluation.workers import SimulatorEnv  # noqa: E402
 
@@ -118,7 +119,7 @@ def test_resume_skips_finished_episodes(first_run, checkpoint, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(first_run[0], out)
     first = (out / "results.jsonl").read_text()
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(ConfigError, match="--resume"):
         evaluate(_config(checkpoint, out, episodes_per_task=1))
     with pytest.raises(ValueError, match="max_steps"):
         evaluate(_config(checkpoint, out, max_steps=MAX_STEPS + 1, episodes_per_task=1, resume=True))
