@@ -221,3 +221,17 @@ def test_inspect_prints_bytes_per_frame_per_array(caches):
     assert 197 * 64 < tokens < 1.1 * 197 * 64  # int8, one byte a value, plus chunk checksums and the index
     total = sum(float(v[0].replace(",", "")) for k, v in rows.items() if k != "total")
     assert float(rows["total"][2].replace(",", "")) == pytest.approx(total, abs=len(rows))
+
+
+def test_the_commands_take_the_format_and_preload_options(raw_suite, tiny_encoders, tmp_path):
+    out = tmp_path / "c"
+    result = CliRunner().invoke(app, cache_args(raw_suite, out, tiny_encoders, "--token-dtype", "int8",
+                                                "--max-episodes", "6"))
+    assert result.exit_code == 0, result.output
+    assert "projected size" in result.output and open_cache(out).token_dtype == "int8"
+    result = CliRunner().invoke(app, ["train", "--cache", str(out), "--out", str(tmp_path / "run"), "--preset", "tiny",
+                                      "--device", "cpu", "--max-steps", "2", "--preload", "host"])
+    assert result.exit_code == 0, result.output
+    assert "preload host: train split" in result.output
+    result = CliRunner().invoke(app, cache_args(raw_suite, tmp_path / "d", tiny_encoders, "--token-dtype", "int4"))
+    assert result.exit_code != 0 and "'int4' is not one of float16, int8" in result.output
