@@ -14,7 +14,7 @@ What a frame stores, and why:
   (a per-token absmax alone spends the 8 bits on them) and a few tokens with far larger norms (a per-channel
   absmax alone spends the bits on those), so `quantize_tokens` first takes out each token's scale, measured
   with every channel at equal weight (so the outlier channels do not decide it), then quantizes each channel
-  by its absmax over the frame's tokens. bench/int8_tokens.py measures the alternatives.
+  by its absmax over the frame's tokens. bench/cache_format.py measures the alternatives.
 - state and action arrays float32, as in version 1.
 Every chunk (one frame of one array) carries a crc32c of its stored bytes."""
 
