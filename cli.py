@@ -14,13 +14,14 @@ import typer
 from typer.core import TyperGroup
 
 from common.devices import DEVICE_NAMES, check_device_name
+from common.distributed import Dist
 from common.errors import ConfigError, UserError
 from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, SUITES
 
 DEBUG_ENV = "WORLDDIT_DEBUG"  # set (or pass --debug) for a traceback with every error
 EXIT_REFUSED, EXIT_INTERRUPTED = 1, 130
 # Commands that continue an interrupted run with --resume; the others resume when run again unchanged.
-RESUMED_WITH_FLAG = ("train", "eval")
+RESUMED_WITH_FLAG = ("train", "eval", "select")
 # Usage errors (unknown options, bad values) are BadParameter's base class, whichever click typer runs on.
 UsageError = typer.BadParameter.__mro__[1]
 
@@ -47,7 +48,11 @@ class _Commands(TyperGroup):
             argv = [a for a in self.argv if a != "--debug"]
             if ctx.invoked_subcommand in RESUMED_WITH_FLAG and "--resume" not in argv:
                 argv.append("--resume")
-            typer.echo(f"\nworlddit: interrupted; to continue, run: {shlex.join(['worlddit', *argv])}", err=True)
+            dist = Dist.from_env()
+            launcher = ["worlddit"] if dist.world == 1 else [
+                "torchrun", "--nproc-per-node", os.environ.get("LOCAL_WORLD_SIZE", str(dist.world)), "-m", "cli"]
+            if dist.main:
+                typer.echo(f"\nworlddit: interrupted; to continue, run: {shlex.join([*launcher, *argv])}", err=True)
             raise typer.Exit(EXIT_INTERRUPTED)
 
 

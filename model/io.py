@@ -22,7 +22,7 @@ from .policy import WorldDiTPolicy
 FORMAT, VERSION = "worlddit-policy", 1
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
 # A run folder keeps its checkpoints in RUN/checkpoints/step_N; `last` links to the newest.
-CHECKPOINTS, LAST = "checkpoints", "last"
+CHECKPOINTS, LAST, STEP_PREFIX = "checkpoints", "last", "step_"
 
 
 class CheckpointFormatError(UserError, ValueError):
@@ -30,13 +30,19 @@ class CheckpointFormatError(UserError, ValueError):
 
 
 def resolve_checkpoint(path: Union[str, Path]) -> Path:
-    """A checkpoint folder as given, or a run folder's (or its checkpoints/ folder's) newest checkpoint."""
+    """A checkpoint folder as given, or a run folder's (or its checkpoints/ folder's) newest checkpoint: the one
+    `last` links to, or the newest complete step_N where that link is missing or dangling."""
     path = Path(path)
     for candidate in (path, path / LAST, path / CHECKPOINTS / LAST):
         if (candidate / CONFIG).is_file():
             return candidate
+    for folder in (path / CHECKPOINTS, path):
+        steps = sorted(p for p in folder.glob(f"{STEP_PREFIX}*") if (p / CONFIG).is_file())
+        if steps:
+            return steps[-1]
     raise CheckpointFormatError(f"{path}: neither a policy checkpoint ({CONFIG} missing) nor a run folder with "
-                                f"{CHECKPOINTS}/{LAST}; pass RUN/{CHECKPOINTS}/{LAST} or RUN/{CHECKPOINTS}/step_N")
+                                f"{CHECKPOINTS}/{STEP_PREFIX}N; pass RUN, RUN/{CHECKPOINTS}/{LAST} or "
+                                f"RUN/{CHECKPOINTS}/{STEP_PREFIX}N")
 
 
 def _atomic_write(path: Path, write: Callable[[str], None]) -> None:

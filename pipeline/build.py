@@ -157,24 +157,33 @@ def build_cache(cfg: CacheConfig) -> Path:
 
 
 def _remove_damaged_shards(out: Path) -> None:
-    """--repair: check every chunk's crc32c of a finished cache, as `worlddit inspect` does, and remove the
-    shards with a problem (only those: they are this build's own), so that this run writes them again."""
+    """--repair: check every chunk's crc32c of every complete shard of a finished cache, as `worlddit inspect`
+    does, and remove the shards with a problem (only those: they are this build's own), so that this run writes
+    them again; missing or unfinished shards it writes anyway."""
+    import zarr
+
+    from cache_schemas.validate import check_shard
     from common.progress import progress
 
     if not (out / v1.MANIFEST).is_file():
         raise CacheConfigMismatch(f"--repair: {out} holds no finished cache; run the same command without "
                                   f"--repair to complete the build")
-    try:
-        cache = open_cache(out)
-    except CacheError as e:  # missing or unfinished shards: this build writes those again anyway
-        _log(f"repair: {str(e).splitlines()[0]} (rewritten by this build; --repair again to verify the rest)")
-        return
-    problems = cache.check_shards(deep=True, progress=lambda xs: progress(xs, desc="verifying", unit="shard"))
-    damaged = sorted({p.split("/")[0].split(":")[0] for p in problems})
-    for name in damaged:
-        shutil.rmtree(out / v1.SHARDS / name)
+    manifest = json.loads((out / v1.MANIFEST).read_text())
+    dims, specs = v2.dims(v1.dims_from_manifest(manifest)), v2.frame_arrays(v2.token_dtype_of(manifest))
+    damaged = []
+    for path in progress(sorted((out / v1.SHARDS).glob("*.zarr")), desc="verifying", unit="shard"):
+        if not shard_is_complete(path):
+            continue
+        try:
+            group = zarr.open_group(path, mode="r")
+            problems = check_shard(group, path, group.attrs["num_frames"], specs, dims, deep=True)
+        except Exception as e:  # an unreadable index or metadata is damage too
+            problems = [f"{path.name}: {e}"]
+        if problems:
+            damaged.append(path.name)
+            shutil.rmtree(path)
     _log(f"repair: {len(damaged)} damaged shard(s) removed to be rebuilt: {', '.join(damaged)}" if damaged
-         else "repair: every shard verified, nothing to rebuild")
+         else "repair: every complete shard verified, nothing damaged")
 
 
 def _log_split(episodes: list[EpisodePlan], val_fraction: float) -> None:
@@ -226,7 +235,11 @@ def _claim(out: Path, record: dict, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise CacheConfigMismatch(f"--out {out} is a file, not a directory")
     if path.is_file():
-        existing = json.loads(path.read_text())
+        try:
+            existing = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise CacheConfigMismatch(f"{path}: not readable as JSON ({e}); the build record of this folder is "
+                                      f"damaged: build into another --out") from e
         if existing == record:
             return
         if not overwrite:
@@ -311,8 +324,13 @@ def _statistics(out: Path, episodes: list[EpisodePlan]) -> dict:
     names = {"action": "action", "state_ee": "state/ee", "state_gripper": "state/gripper", "state_joint": "state/joint"}
     parts = {k: [] for k in names}
     for shard in sorted({ep.shard for ep in train}):
-        g = zarr.open_group(out / v1.SHARDS / v1.shard_name(shard), mode="r")
-        data = {k: g[name][...] for k, name in names.items()}
+        path = out / v1.SHARDS / v1.shard_name(shard)
+        try:
+            g = zarr.open_group(path, mode="r")
+            data = {k: g[name][...] for k, name in names.items()}
+        except Exception as e:  # a crc32c mismatch or an unreadable chunk
+            raise CacheError(f"{path}: damaged ({type(e).__name__}: {e}); the same command with --repair "
+                             f"rebuilds the damaged shards") from e
         for ep in (ep for ep in train if ep.shard == shard):
             for k in names:
                 parts[k].append(data[k][ep.offset:ep.offset + ep.length])

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import os
 from pathlib import Path
 
 import torch
@@ -135,7 +134,8 @@ def _check_vit(model: nn.Module, name: str) -> None:
     patch = getattr(getattr(model, "patch_embed", None), "patch_size", None)
     size = getattr(getattr(model, "patch_embed", None), "img_size", None)
     if tuple(patch or ()) != (PATCH_SIZE, PATCH_SIZE) or tuple(size or ()) != (IMAGE_SIZE, IMAGE_SIZE):
-        raise ConfigError(f"{name!r}: need a ViT with patch {PATCH_SIZE} at {IMAGE_SIZE}, got patch {patch} size {size}")
+        raise ConfigError(f"{name!r}: need a ViT with patch {PATCH_SIZE} at {IMAGE_SIZE}, got patch {patch} "
+                          f"size {size}")
     if getattr(model, "num_prefix_tokens", None) != 1:
         raise ConfigError(f"{name!r}: need exactly one prefix (CLS) token, got {model.num_prefix_tokens}")
 

@@ -79,6 +79,7 @@ class LeRobotSource:
         self.joint_key = next((k for k in JOINT_KEYS if _shape(self.features.get(k)) == (7,)), None)
         self._meta_files: list[Path] = []  # the episode metadata read, for files()
         self._table: tuple | None = None  # (file, columns, pyarrow table): the last data file read
+        self._check_paths(info)
         found = self._v2_episodes(info) if self.version.startswith("v2") else self._v3_episodes(info)
         self._select(found, suite)
 
@@ -108,6 +109,19 @@ class LeRobotSource:
                                              f"{_shape(self.features[name])}, expected ({dim},) for the {what}")
                 return name
         raise LeRobotFormatError(f"{self.info_path}: no {what} feature (tried {', '.join(names)})")
+
+    def _check_paths(self, info: dict) -> None:
+        """The file-name templates (and v2's chunk size) the episode records are resolved with."""
+        needed = ["data_path"] + (["video_path"] if any(self.features[c]["dtype"] == "video"
+                                                         for c in self.cameras) else [])
+        missing = [k for k in needed if not isinstance(info.get(k), str)]
+        if missing:
+            raise LeRobotFormatError(f"{self.info_path}: no {' or '.join(map(repr, missing))} (the file-name "
+                                     f"templates of the dataset's parquet and video files)")
+        if self.version.startswith("v2") and not (isinstance(info.get("chunks_size", 1000), int)
+                                                   and info.get("chunks_size", 1000) > 0):
+            raise LeRobotFormatError(f"{self.info_path}: chunks_size {info['chunks_size']!r}, expected a positive "
+                                     f"integer")
 
     def _v2_episodes(self, info: dict) -> list[_Episode]:
         path = self.root / "meta" / "episodes.jsonl"
@@ -171,11 +185,19 @@ class LeRobotSource:
         self.tasks = [SourceTask(name, next(e.instruction for e in kept if names[e.instruction][0] == name),
                                  "tasks table") for name, _ in by_name]
         self.task_name_from = {name: how for name, how in by_name}
+        unnamed = [name for name, how in by_name if how == "instruction"]
+        if unnamed:  # eval cannot map these to a LIBERO task: say so now, not at evaluation time
+            print(f"[cache] {len(unnamed)} instruction(s) match no single LIBERO task of "
+                  f"{suite if suite in SUITES else 'any suite'} (shared by several, or by none), so their episodes "
+                  f"form one task each, named by their words: {', '.join(unnamed[:3])}"
+                  f"{' ...' if len(unnamed) > 3 else ''}; `worlddit eval` cannot map them to a LIBERO task",
+                  flush=True)
         order = sorted(kept, key=lambda e: (index[names[e.instruction][0]], e.index))
         for e in order:
             self._check_files(e)
         self._episodes = {e.key: e for e in order}
-        self._refs = [EpisodeRef(index[names[e.instruction][0]], self.root.name, e.key) for e in order]
+        self._refs = [EpisodeRef(index[names[e.instruction][0]], self.root.name, e.key,
+                                split_identity=f"lerobot/{names[e.instruction][0]}/{e.key}") for e in order]
         self.suite = suite if suite in SUITES else None
 
     def _check_files(self, e: _Episode) -> None:

@@ -40,9 +40,9 @@ def noop_keep_mask(actions: np.ndarray, threshold: float = NOOP_THRESHOLD) -> np
     return keep
 
 
-def split_of(source_name: str, demo_key: str, val_fraction: float) -> str:
+def split_of(identity: str, val_fraction: float) -> str:
     """Per-episode split from a hash of its identity: stable across runs, machines and --max-episodes."""
-    u = int.from_bytes(hashlib.sha256(f"{source_name}/{demo_key}".encode()).digest()[:8], "big") / 2.0 ** 64
+    u = int.from_bytes(hashlib.sha256(identity.encode()).digest()[:8], "big") / 2.0 ** 64
     return "val" if u < val_fraction else "train"
 
 
@@ -61,7 +61,7 @@ def plan_cache(source: Source, episodes_per_shard: int, max_episodes: int | None
         if length == 0:
             continue
         episodes.append(EpisodePlan(len(episodes), ref.task_index, ref, source.origin(ref), keep, length,
-                                    split_of(ref.file, ref.key, val_fraction)))
+                                    split_of(ref.identity, val_fraction)))
     if not episodes:
         raise ConfigError(f"{source.root}: no episodes to cache (--max-episodes or --drop-noops left none)")
     _assign_shards(episodes, episodes_per_shard)

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from cache_schemas import v1
+from common.errors import UserError
 from common.progress import progress
 from pipeline import encoders as enc
 from pipeline.plan import EpisodePlan
@@ -22,6 +23,10 @@ def _write_all(cfg, out: Path, source: Source, shards: dict[int, list[EpisodePla
         write_shard(out, shard, episodes, source, encoder, cfg.batch_size, v1.dims_from_manifest(record), on_frames)
 
 
+class CacheWorkerRefusal(UserError, RuntimeError):
+    """A worker process refused its input (a bad file, a missing frame); its message, as the parent's."""
+
+
 def _worker(cfg, out: Path, shards: dict, record: dict, threads: int, queue) -> None:
     torch.set_num_threads(threads)
     device = enc.resolve_device(cfg.device)
@@ -29,7 +34,11 @@ def _worker(cfg, out: Path, shards: dict, record: dict, threads: int, queue) -> 
                                      enc.resolve_dtype(cfg.dtype, device))
     if encoder.identity["checksum"] != record["encoders"]["image"]["checksum"]:
         raise enc.EncoderMismatchError("a worker loaded other image-encoder weights than the build records")
-    _write_all(cfg, out, source_of(cfg), shards, encoder, record, queue.put)  # its own handles, like its encoder
+    try:
+        _write_all(cfg, out, source_of(cfg), shards, encoder, record, queue.put)  # its own handles, like its encoder
+    except UserError as e:  # the parent reports it as one line, as it would its own
+        queue.put(str(e))
+        raise SystemExit(1) from None
 
 
 def run_shards(cfg, out: Path, source: Source, shards: dict[int, list[EpisodePlan]], encoder, record: dict,
@@ -49,11 +58,19 @@ def run_shards(cfg, out: Path, source: Source, shards: dict[int, list[EpisodePla
                                                    threads, queue), daemon=True) for w in range(workers)]
         for p in procs:
             p.start()
+        refusals = []
         while any(p.is_alive() for p in procs) or not queue.empty():
             try:
-                bar.update(queue.get(timeout=0.5))
+                item = queue.get(timeout=0.5)
             except Exception:  # queue.Empty: poll the processes again
-                pass
+                continue
+            if isinstance(item, str):
+                refusals.append(item)
+            else:
+                bar.update(item)
+        if refusals:
+            raise CacheWorkerRefusal(f"{refusals[0]} (complete shards are kept: fix the cause and run the same "
+                                     f"command again)")
         failed = [p.exitcode for p in procs if p.exitcode != 0]
         if failed:
             raise RuntimeError(f"{len(failed)} cache worker(s) failed (exit codes {failed}); see their errors "

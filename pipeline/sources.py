@@ -54,6 +54,13 @@ class EpisodeRef:
     task_index: int  # into Source.tasks
     file: str  # episodes table `source_file`: the HDF5 file name, or the LeRobot dataset's directory name
     key: str  # episodes table `demo_key`: "demo_<i>", or "episode_<index:06d>"
+    # What the train/val split hashes: it must not change when the data moves; None: "file/key" (an HDF5 file's
+    # name is its task's, a LeRobot directory's name is wherever the user put it, so LeRobot sets its own).
+    split_identity: str | None = None
+
+    @property
+    def identity(self) -> str:
+        return self.split_identity or f"{self.file}/{self.key}"
 
 
 class Source(Protocol):

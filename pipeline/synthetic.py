@@ -26,7 +26,8 @@ def synthetic_demo(rng: np.random.Generator, length: int, size: int = 128) -> Ra
         joint_states=rng.standard_normal((length, 7)),
         actions=np.concatenate([rng.uniform(-1, 1, (length, 6)), np.sign(rng.uniform(-1, 1, (length, 1)))], 1),
         states=rng.standard_normal((length, 20)), robot_states=rng.standard_normal((length, 9)),
-        rewards=np.eye(1, length, length - 1, dtype=np.uint8)[0], dones=np.eye(1, length, length - 1, dtype=np.uint8)[0],
+        rewards=np.eye(1, length, length - 1, dtype=np.uint8)[0],
+        dones=np.eye(1, length, length - 1, dtype=np.uint8)[0],
         init_state=rng.standard_normal(20), model_file="<mujoco/>")
 
 

@@ -123,10 +123,10 @@ def test_manifest_records_everything(built, raw_suite, tiny_encoders):
 
 
 def test_split_is_deterministic_per_episode():
-    assert split_of("A_demo.hdf5", "demo_3", 0.5) == split_of("A_demo.hdf5", "demo_3", 0.5)
-    frac = np.mean([split_of("A_demo.hdf5", f"demo_{i}", 0.2) == "val" for i in range(2000)])
+    assert split_of("A_demo.hdf5/demo_3", 0.5) == split_of("A_demo.hdf5/demo_3", 0.5)
+    frac = np.mean([split_of(f"A_demo.hdf5/demo_{i}", 0.2) == "val" for i in range(2000)])
     assert 0.17 < frac < 0.23
-    assert split_of("A_demo.hdf5", "demo_3", 0.0) == "train"
+    assert split_of("A_demo.hdf5/demo_3", 0.0) == "train"
 
 
 def test_noop_mask():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -244,6 +245,20 @@ def test_source_detection_and_forcing(raw, tmp_path):
         open_source(tmp_path)
 
 
+def test_lerobot_split_does_not_depend_on_where_the_set_lies(raw, tmp_path):
+    from pipeline.plan import plan_cache
+
+    root = lerobot(raw, tmp_path / "set", frames="image")
+    (tmp_path / "snapshots").mkdir()
+    moved = root.rename(tmp_path / "snapshots" / "0123abcd")  # as a hub cache would name it
+    splits = [ep.split for ep in plan_cache(LeRobotSource(moved), 2, val_fraction=0.5)]
+    identities = [ref.identity for ref in LeRobotSource(moved).episodes()]
+    assert all("0123abcd" not in i and "set" not in i.split("/")[0] for i in identities), identities
+    assert "val" in splits and "train" in splits  # the fraction is exercised, not trivially one-sided
+    shutil.copytree(moved, tmp_path / "elsewhere")
+    assert [ep.split for ep in plan_cache(LeRobotSource(tmp_path / "elsewhere"), 2, val_fraction=0.5)] == splits
+
+
 # ---- bad LeRobot input: one line naming the file and the place ---------------------------------------------
 def _edit_json(path: Path, fn) -> None:
     path.write_text(json.dumps(fn(json.loads(path.read_text()))))
@@ -307,6 +322,11 @@ BAD_LEROBOT = {  # name: (layout, damage, file the message names, what it says)
                          "at 0.0000s"),
     "rows vs length": ("v2.1-h264", _longer_episode, "data/chunk-000/episode_000001.parquet",
                        "episode 1: 11 rows, but the episode metadata says length 12"),
+    "no data path": ("v3.0-av1", lambda r: _edit_json(r / "meta/info.json",
+                                                      lambda i: {k: v for k, v in i.items() if k != "data_path"}),
+                     "meta/info.json", "no 'data_path'"),
+    "bad chunk size": ("v2.1-h264", lambda r: _edit_json(r / "meta/info.json", lambda i: {**i, "chunks_size": "x"}),
+                       "meta/info.json", "chunks_size 'x', expected a positive integer"),
 }
 LAYOUTS = {"v3.0-png": dict(version="v3.0", frames="image"), "v3.0-av1": dict(version="v3.0", frames="video"),
            "v2.1-h264": dict(version="v2.1", frames="video", codec="libx264")}

@@ -215,3 +215,43 @@ def test_a_flipped_byte_is_reported_quietly_and_repaired(cache_dir, raw_suite, t
     assert run("inspect", copy).exit_code == 0
     repaired = {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
     assert repaired == original  # the rebuilt shard is byte for byte the one that was damaged
+
+
+def test_rerun_and_repair_with_a_damaged_and_a_missing_shard(cache_dir, raw_suite, tiny_encoders, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(cache_dir, copy)
+    original = {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    chunk = sorted((copy / "shards" / "00000.zarr" / "action").rglob("c/*/*"))[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    chunk.write_bytes(bytes(data))
+    shutil.rmtree(copy / "shards" / "00002.zarr")
+    result = run(*cache_args(raw_suite, copy, tiny_encoders))  # rewrites the missing shard, then meets the damage
+    assert_one_line_refusal(result, "00000.zarr", "damaged", "--repair")
+    result = run(*cache_args(raw_suite, copy, tiny_encoders, "--repair"))
+    assert result.exit_code == 0 and "1 damaged shard(s) removed to be rebuilt: 00000.zarr" in result.output
+    assert {p.relative_to(copy): p.read_bytes() for p in copy.rglob("*") if p.is_file()} == original
+
+
+def test_a_worker_process_refusal_is_one_line(raw_suite, tiny_encoders, tmp_path):
+    import h5py
+
+    raw = tmp_path / "raw"
+    shutil.copytree(raw_suite, raw)
+    bad = sorted(raw.glob("*.hdf5"))[-1]
+    with h5py.File(bad, "r+") as f:
+        f["data/demo_1/actions"][0, 0] = float("nan")
+    result = run(*cache_args(raw, tmp_path / "c", tiny_encoders, "--workers", "2"))
+    assert_one_line_refusal(result, bad.name, "demo_1", "NaN")
+
+
+def test_a_run_folder_with_a_dangling_last_means_its_newest_step(trained, tmp_path):
+    from model.io import resolve_checkpoint
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(trained, run_dir, symlinks=True)
+    (run_dir / "checkpoints" / "last").unlink()
+    (run_dir / "checkpoints" / "last").symlink_to("step_99999999")  # a crash between save and link
+    newest = sorted((run_dir / "checkpoints").glob("step_*"))[-1]
+    assert resolve_checkpoint(run_dir) == newest and resolve_checkpoint(run_dir / "checkpoints") == newest
+    assert resolve_checkpoint(newest) == newest

@@ -19,11 +19,10 @@ import torch
 
 from cache_schemas import SCHEMA_VERSION
 from common.errors import UserError
-from model.io import CHECKPOINTS, LAST, load_policy, save_policy
+from model.io import CHECKPOINTS, LAST, STEP_PREFIX, load_policy, save_policy
 from training.data import encoder_key
 
 STATE, EMA = "train_state.pt", "ema"
-PREFIX = "step_"  # checkpoints/step_NNNNNNNN; checkpoints/last is a symlink to the newest
 
 
 class CheckpointError(UserError, RuntimeError):
@@ -33,7 +32,7 @@ class CheckpointError(UserError, RuntimeError):
 def checkpoint_dirs(run_dir: Path) -> list[Path]:
     """Complete checkpoints, oldest first (temporary directories start with '.')."""
     root = Path(run_dir) / CHECKPOINTS
-    return sorted(root.glob(f"{PREFIX}*")) if root.is_dir() else []
+    return sorted(root.glob(f"{STEP_PREFIX}*")) if root.is_dir() else []
 
 
 def latest_checkpoint(run_dir: Path) -> Optional[Path]:
@@ -44,7 +43,7 @@ def latest_checkpoint(run_dir: Path) -> Optional[Path]:
 def save_checkpoint(run_dir: Path, step: int, policy, ema, train_state: dict, meta: dict, keep: int) -> Path:
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
-    final = root / f"{PREFIX}{step:08d}"
+    final = root / f"{STEP_PREFIX}{step:08d}"
     tmp = root / f".tmp-{final.name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     save_policy(policy, tmp, meta)

@@ -4,8 +4,9 @@ A resumed run first drops what was logged after its checkpoint, so every step ap
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from common.files import atomic_write_text
 
 METRICS, TENSORBOARD = "metrics.jsonl", "tensorboard"
 
@@ -32,9 +33,7 @@ class MetricsLog:
                 continue
             if row.get("step", 0) <= step:
                 rows.append(line)
-        tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        tmp.write_text("".join(f"{r}\n" for r in rows))
-        os.replace(tmp, self.path)
+        atomic_write_text(self.path, "".join(f"{r}\n" for r in rows))
 
     def write(self, row: dict) -> None:
         self.file.write(json.dumps(row) + "\n")
