@@ -235,3 +235,25 @@ def test_the_commands_take_the_format_and_preload_options(raw_suite, tiny_encode
     assert "preload host: train split" in result.output
     result = CliRunner().invoke(app, cache_args(raw_suite, tmp_path / "d", tiny_encoders, "--token-dtype", "int4"))
     assert result.exit_code != 0 and "'int4' is not one of float16, int8" in result.output
+
+
+def test_two_preloaded_ranks_train_as_one_streaming_process(caches, tmp_path):
+    """Every rank holds the whole train split: 2 gloo processes with --preload host reach the weights of one
+    process streaming with 2 accumulated micro-batches (global batch 4 either way)."""
+    import os
+    import subprocess
+    import sys
+
+    one = train(TrainConfig.preset("tiny", caches=[caches["int8"]], out=tmp_path / "one", device="cpu",
+                                   max_steps=3, batch_size=2, grad_accum=2, val_every=100))
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                           "-m", "cli", "train", "--cache", str(caches["int8"]), "--out", str(tmp_path / "two"),
+                           "--preset", "tiny", "--max-steps", "3", "--batch-size", "2", "--grad-accum", "1",
+                           "--device", "cpu", "--val-every", "100", "--workers", "0", "--preload", "host"],
+                          cwd=Path(__file__).parents[1], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    a, b = load_file(str(one / "model.safetensors")), load_file(str(tmp_path / "two" / "checkpoints" / "last" /
+                                                                  "model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
