@@ -5,7 +5,10 @@ DESIGN.md reference, the trainer's device-side decoding, preloaded == streamed w
 from __future__ import annotations
 
 import errno
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -240,10 +243,6 @@ def test_the_commands_take_the_format_and_preload_options(raw_suite, tiny_encode
 def test_two_preloaded_ranks_train_as_one_streaming_process(caches, tmp_path):
     """Every rank holds the whole train split: 2 gloo processes with --preload host reach the weights of one
     process streaming with 2 accumulated micro-batches (global batch 4 either way)."""
-    import os
-    import subprocess
-    import sys
-
     one = train(TrainConfig.preset("tiny", caches=[caches["int8"]], out=tmp_path / "one", device="cpu",
                                    max_steps=3, batch_size=2, grad_accum=2, val_every=100))
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
