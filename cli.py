@@ -117,9 +117,9 @@ def _choice(values):
     return check
 
 
-def _fraction(value: float) -> float:
-    """Option callback: a fraction in [0, 1)."""
-    if not 0.0 <= value < 1.0:
+def _fraction(value: Optional[float]) -> Optional[float]:
+    """Option callback: a fraction in [0, 1) (None: the config's default)."""
+    if value is not None and not 0.0 <= value < 1.0:
         raise typer.BadParameter(f"{value} is outside [0, 1)")
     return value
 
@@ -147,19 +147,24 @@ def cache(
     suite: str = typer.Option(..., callback=_choice((*SUITES, CUSTOM_SUITE)),
                                help=f"LIBERO suite of the data ({CUSTOM_SUITE}: data of no LIBERO suite)."),
     out: Path = typer.Option(..., help="Cache directory to create or complete."),
-    image_encoder: str = typer.Option("vit_base_patch16_224.mae", help="timm model name (patch 16, 224)."),
+    image_encoder: Optional[str] = typer.Option(None, help="timm model name (patch 16, 224); default: the MAE "
+                                                "ViT-B/16, vit_base_patch16_224.mae."),
     image_weights: Optional[Path] = typer.Option(None, help="Local safetensors file; default: timm hub loading."),
-    text_encoder: str = typer.Option("openai/clip-vit-base-patch32", help="HF hub id or save_pretrained dir."),
+    text_encoder: Optional[str] = typer.Option(None, help="HF hub id or save_pretrained dir; default: "
+                                               "openai/clip-vit-base-patch32."),
     random_weights: bool = typer.Option(False, help="Random encoder weights (tests, smoke runs); recorded."),
-    device: str = typer.Option("auto", callback=_device, help=DEVICE_NAMES),
-    dtype: str = typer.Option("auto", callback=_choice(COMPUTE_DTYPES),
-                              help="Encoder compute dtype; auto: bfloat16 on CUDA, float32 on a CPU."),
-    batch_size: int = typer.Option(64, help="Frames per encoder forward, batched across episodes."),
-    episodes_per_shard: int = typer.Option(50),
+    device: Optional[str] = typer.Option(None, callback=_device, help=DEVICE_NAMES),
+    dtype: Optional[str] = typer.Option(None, callback=_choice(COMPUTE_DTYPES),
+                                        help="Encoder compute dtype; auto (default): bfloat16 on CUDA, float32 on "
+                                             "a CPU."),
+    batch_size: Optional[int] = typer.Option(None, help="Frames per encoder forward, batched across episodes "
+                                             "(default 64)."),
+    episodes_per_shard: Optional[int] = typer.Option(None, help="Episodes per shard (default 50)."),
     max_episodes: Optional[int] = typer.Option(None, help="Cache only the first N episodes (smoke runs)."),
-    val_fraction: float = typer.Option(0.02, callback=_fraction,
-                                       help="Fraction of episodes held out, chosen per episode, in [0, 1)."),
-    workers: int = typer.Option(1, help="Processes writing different shards in parallel."),
+    val_fraction: Optional[float] = typer.Option(None, callback=_fraction,
+                                                 help="Fraction of episodes held out, chosen per episode, in [0, 1) "
+                                                      "(default 0.02)."),
+    workers: Optional[int] = typer.Option(None, help="Processes writing different shards in parallel (default 1)."),
     overwrite: bool = typer.Option(False, help="Replace an existing cache built with another configuration "
                                    "(only a folder holding a cache's build.json; the cache's own files only)."),
     repair: bool = typer.Option(False, help="Verify every chunk of the finished cache in --out and rebuild the "
@@ -181,13 +186,12 @@ def cache(
     from pipeline.build import CacheConfig, build_cache
 
     build_cache(CacheConfig(
-        raw_dir=raw_dir, suite=suite, out=out, image_encoder=image_encoder, image_weights=image_weights,
-        text_encoder=text_encoder, random_weights=random_weights, device=device, dtype=dtype,
-        batch_size=batch_size, episodes_per_shard=episodes_per_shard, max_episodes=max_episodes,
-        val_fraction=val_fraction, workers=workers, overwrite=overwrite, repair=repair, drop_noops=drop_noops,
-        token_dtype=token_dtype or CacheConfig.token_dtype, force=force, source=source or CacheConfig.source,
-        camera_keys=_camera_keys(camera_keys),
-    ))
+        raw_dir=raw_dir, suite=suite, out=out, random_weights=random_weights, overwrite=overwrite, repair=repair,
+        drop_noops=drop_noops, force=force, **_given(
+            image_encoder=image_encoder, image_weights=image_weights, text_encoder=text_encoder, device=device,
+            dtype=dtype, batch_size=batch_size, episodes_per_shard=episodes_per_shard, max_episodes=max_episodes,
+            val_fraction=val_fraction, workers=workers, token_dtype=token_dtype, source=source,
+            camera_keys=_camera_keys(camera_keys))))
 
 
 def _camera_keys(csv: Optional[str]) -> Optional[tuple]:
