@@ -6,7 +6,8 @@ ViT-B/16 image encoder) against simulator time per step, and episodes per hour w
 Policy time per control step = encoding both camera frames (every step) + one chunk (20 Euler steps) per
 EXECUTED_ACTIONS steps, measured through the evaluator's `Agent`, batched over the environments. Episodes per
 hour are measured on short episodes (reset included) with the real loop (`run_episodes` over worker
-processes), and projected for full-length episodes of the suite from the per-step and per-reset times. Prints a table and, last, one line `RESULT {json}`.
+processes), and projected for full-length episodes of the suite from the per-step and per-reset times. Prints a
+table and, last, one line `RESULT {json}`.
 """
 
 from __future__ import annotations

@@ -154,7 +154,7 @@ class Cache:
 
     def array(self, shard: int, name: str):
         """Array `name` of a shard, sliceable along frames: the direct shard reader where the layout is the
-        cache's, else Zarr. Handles are kept (opening costs ~1.5 ms) and reopened after a fork."""
+        cache's, else Zarr. Handles are kept (opening one costs far more than a read) and reopened after a fork."""
         group = self.group(shard)  # also resets the handles after a fork
         with self._lock:
             if (shard, name) not in self._arrays:

@@ -1,11 +1,11 @@
 """A direct reader for the frame arrays the cache writes: frames [a, b) with one `preadv` per Zarr shard file
-touched, instead of Zarr's per-chunk machinery (measured here: ~2 ms per call plus ~0.5 ms per frame, several
-times the raw read of a ViT-B token frame).
+touched, instead of Zarr's per-chunk machinery, whose per-call and per-chunk costs exceed the raw read of a
+ViT-B token frame (bench/train_throughput.py compares both).
 
 Each frame's crc32c is verified the first time a reader reads it, not at every read: a complete cache never
-changes, and training reads each frame about C times per epoch for many epochs. Checking every read cost the
-training loader 3.4x its rate here (crc32c runs at about the speed of the read itself); checking once costs
-the first epoch only. `worlddit inspect` checks every chunk at any time.
+changes, and training reads each frame about C times per epoch for many epochs, while crc32c runs at about
+the speed of the read itself: checking once costs the first epoch only. `worlddit inspect` checks every chunk
+at any time.
 
 At most half the open-file soft limit (up to 1024) of data files are open at once per process (`OpenFiles`,
 least recently used closed first): a libero_90 cache has about 16k of them (90 shards x 26 files x 7 arrays),
@@ -47,7 +47,7 @@ def _crc_ok(data, stored: int) -> bool:
 class OpenFiles:
     """This process's descriptors of shard data files, at most `limit` open; the least recently used idle one is
     closed first, one in use by a read never (a closed descriptor's number could be reused by another file).
-    Keys are (reader, file): each reader sees the files as they were when it first opened them, as before."""
+    Keys are (reader, file): each reader sees the files as they were when it first opened them."""
 
     def __init__(self, limit: int):
         self.limit = limit

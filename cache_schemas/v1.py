@@ -2,7 +2,7 @@
 the manifest's keys, shard naming and the symbolic dimensions. The frame arrays of the current version (names,
 dtypes, codecs) are in cache_schemas/v2.py.
 
-DESIGN.md, "Cache format (version 1)". Symbolic dimensions: F frames in a shard, T image tokens (1 + 196),
+docs/DESIGN.md, "Cache format (version 1)". Symbolic dimensions: F frames in a shard, T image tokens (1 + 196),
 D image token width, R kept RGB-target patches (64), Q patch size (768), E text embedding width.
 """
 
@@ -55,7 +55,7 @@ MANIFEST_KEYS = ("schema", "schema_version", "suite", "encoders", "preprocessing
 
 
 def evenly_spaced(first: int, last: int, n: int) -> tuple[int, ...]:
-    """n patch rows (= cols) spread evenly over first..last, both ends kept: DESIGN.md, "RGB target"."""
+    """n patch rows (= cols) spread evenly over first..last, both ends kept: docs/DESIGN.md, "RGB target"."""
     return tuple(int(r) for r in np.round(np.linspace(first, last, n)))
 
 

@@ -4,8 +4,8 @@ become the values of the batch contract. The directory layout, tables and symbol
 
 What a frame stores, and why:
 - `rgb_target/<camera>` (F, R, Q) uint8: the kept 16x16 patches of the 224x224 bicubic resize of the uint8
-  frame, exactly (that resize is uint8), flattened (row, col, channel) as DESIGN.md's patchify. The per-patch
-  normalization of DESIGN.md ("RGB target") is applied when a batch is formed, on the training device
+  frame, exactly (that resize is uint8), flattened (row, col, channel) as docs/DESIGN.md's patchify. The per-patch
+  normalization of docs/DESIGN.md ("RGB target") is applied when a batch is formed, on the training device
   (`normalize_targets`): no loss, half of float16's bytes, and zstd roughly halves them again (pixels compress).
 - `image_tokens/<camera>` (F, T, D) float16, stored raw (float16 features barely compress, and raw chunks are
   read by the kernel straight into a batch); or, with `--token-dtype int8`, int8 plus

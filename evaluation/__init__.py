@@ -1,4 +1,4 @@
-"""Stage three: closed-loop LIBERO evaluation (DESIGN.md, "Evaluation protocol").
+"""Stage three: closed-loop LIBERO evaluation (docs/DESIGN.md, "Evaluation protocol").
 
 `runner` drives episodes over a pool of simulator worker processes (`workers`); `agent` is the policy side
 (frames encoded once, rolling context, receding horizon, `ensemble`); `results` is the resumable episode log

@@ -1,4 +1,4 @@
-"""Stage three: the closed-loop evaluation over a pool of simulator workers (DESIGN.md, "Evaluation protocol").
+"""Stage three: the closed-loop evaluation over a pool of simulator workers (docs/DESIGN.md, "Evaluation protocol").
 
 `run_episodes` is the loop (environments and policy behind `EnvPool` and `Agent`); `evaluate` composes it
 from a config: the episode plan and its split across torchrun ranks, checkpoint and encoders, resume, outputs.

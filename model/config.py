@@ -43,8 +43,8 @@ class WorldDiTConfig:
     w_rgb: float = 0.001
     loss_reduction: str = "mean"      # LOSS_REDUCTIONS; "sum" scales L_action by H x 7 and L_rgb by 128 x 768
     # training only: std of Gaussian noise added to the standardized state inputs. With few demonstrations the
-    # exact eef position identifies where a demonstration was, so an unregularized network was seen to imitate
-    # from the state alone and ignore the cameras (README, "Demo results").
+    # exact eef position identifies where a demonstration was, so an unregularized network can imitate from the
+    # state alone and ignore the cameras (docs/DEMO_RESULTS.md).
     state_noise: float = 0.0
     use_rgb: bool = True              # world objective on/off (ablations); off drops the RGB modules
 
@@ -78,7 +78,7 @@ class WorldDiTConfig:
     @classmethod
     def demo(cls, **overrides: Any) -> "WorldDiTConfig":
         """The CPU demo's network: tiny widths, but the paper's K = 6 latents per image and 3 blocks, so the
-        context can say where the objects are (K = 2 was seen to miss the grasp). ~1.4x tiny's step time."""
+        context can say where the objects are (with tiny's K = 2 it does not locate them well enough to grasp)."""
         return cls.tiny(**{"num_latents": 6, "depth": 3, **overrides})
 
     def to_dict(self) -> dict[str, Any]:

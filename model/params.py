@@ -106,7 +106,7 @@ def accounting(config: WorldDiTConfig) -> list[tuple[str, int, int]]:
     image = frozen_counts()[f"image_encoder ({IMAGE_ENCODER})"]
     frozen = _count(clip.parameters()) + image + mae_decoder_count()
     paper_trainable, paper_frozen = PAPER["trainable"], PAPER["total"] - PAPER["trainable"]
-    return [("trainable, as built (DESIGN.md)", built, paper_trainable),
+    return [("trainable, as built (docs/DESIGN.md)", built, paper_trainable),
             ("  if actions and RGB had their own adaLN modulation per block", built + config.depth * per_block,
              paper_trainable),
             ("  if adaLN were fed a 2H-wide conditioning vector (blocks and heads)", built + wider, paper_trainable),

@@ -1,5 +1,5 @@
 """The raw LIBERO HDF5 layout (one file per task, as LIBERO's `create_dataset.py` writes it), read and written
-in one module so the recorder and the reader cannot disagree. DESIGN.md, "Raw LIBERO HDF5"."""
+in one module so the recorder and the reader cannot disagree. docs/DESIGN.md, "Raw LIBERO HDF5"."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The one preprocessing function (stage one AND stage three) and the RGB target. DESIGN.md, "Preprocessing",
+"""The one preprocessing function (stage one AND stage three) and the RGB target. docs/DESIGN.md, "Preprocessing",
 "RGB target"."""
 
 from __future__ import annotations

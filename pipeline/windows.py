@@ -1,4 +1,4 @@
-"""Windows over per-frame data. DESIGN.md, "Window": context steps u .. u+C-1, current step i = u+C-1,
+"""Windows over per-frame data. docs/DESIGN.md, "Window": context steps u .. u+C-1, current step i = u+C-1,
 action chunk a_i .. a_{i+H-1}, RGB targets at i+H. Only full windows: N = C + H steps."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The LIBERO evaluation protocol of DESIGN.md, every constant in one place.
+"""The LIBERO evaluation protocol of docs/DESIGN.md, every constant in one place.
 
 The evaluator and the demo recorder both read these, so a recorded demonstration starts from exactly the
 state a policy is evaluated from.

@@ -31,3 +31,23 @@ def cache_args(raw: Path, out: Path, enc: dict, *extra: str) -> list[str]:
             "vit_micro_patch16_224", "--image-weights", str(enc["image"]), "--text-encoder", str(enc["text"]),
             "--device", "cpu", "--dtype", "float32", "--batch-size", "16", "--episodes-per-shard", "3",
             "--val-fraction", "0.2", *extra]
+
+
+TRAIN_LENGTHS = [[16, 18, 14, 20], [15, 17, 19]]  # two tasks: 4 and 3 episodes of 14 to 20 steps
+
+
+def build_train_cache(raw: Path, out: Path, enc: dict) -> Path:
+    """A cache of `raw` as the training tests use it: shards of 3 episodes, a val split of about a fifth."""
+    from pipeline.build import CacheConfig, build_cache
+
+    build_cache(CacheConfig(raw_dir=raw, suite="custom", out=out, image_encoder="vit_micro_patch16_224",
+                            image_weights=enc["image"], text_encoder=str(enc["text"]), device="cpu",
+                            dtype="float32", batch_size=32, episodes_per_shard=3, val_fraction=0.2))
+    return out
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory, tiny_encoders) -> Path:
+    """The training tests' cache (TRAIN_LENGTHS), built once per session."""
+    root = tmp_path_factory.mktemp("train_cache")
+    return build_train_cache(make_raw_suite(root / "raw", TRAIN_LENGTHS), root / "cache", tiny_encoders)

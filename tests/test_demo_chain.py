@@ -66,7 +66,8 @@ def test_three_stages_run_together(chain):
     # The evaluator instructs the task as its training data did (the BDDL's words, not LIBERO's task.language).
     _, meta = load_policy(root / "run" / "checkpoints" / "last", "cpu")
     task = task_info(SUITE, 0)
-    assert meta["cache"]["instructions"] == {task.name: cache.instructions[0]} and cache.instructions[0] != task.language
+    assert meta["cache"]["instructions"] == {task.name: cache.instructions[0]}
+    assert cache.instructions[0] != task.language
     assert "no training instruction" not in output
 
 

@@ -27,7 +27,7 @@ from model.params import accounting
 from pipeline.encoders import load_encoders
 from pipeline.libero_hdf5 import LiberoFile
 from test_model import CFG, make_batch, make_stats, randomized
-from test_train import cache_dir, edited_copy, tiny  # noqa: F401  (cache_dir is a fixture)
+from test_train import edited_copy, tiny
 from training import TrainConfig, Trainer, train
 from training.checkpoint import CheckpointError
 from training.data import Geometry, WindowBatches, WindowIndex, read_episode

@@ -20,29 +20,13 @@ from typer.testing import CliRunner
 
 import cli
 from cache_schemas import CacheError, open_cache, v1
-from pipeline.build import CacheConfig, build_cache
+from conftest import build_train_cache
 from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, Trainer, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
 from training.data import Geometry, HostMemory, WindowBatches, WindowIndex, pooled_stats, read_episode
 from training.loader import bytes_per_window, micro_batches, ordered_map
 from training.order import DataOrder
-
-LENGTHS = [[16, 18, 14, 20], [15, 17, 19]]
-
-
-def build(raw: Path, out: Path, enc: dict) -> Path:
-    build_cache(CacheConfig(raw_dir=raw, suite="custom", out=out, image_encoder="vit_micro_patch16_224",
-                            image_weights=enc["image"], text_encoder=str(enc["text"]), device="cpu",
-                            dtype="float32", batch_size=32, episodes_per_shard=3, val_fraction=0.2))
-    return out
-
-
-@pytest.fixture(scope="session")
-def cache_dir(tmp_path_factory, tiny_encoders) -> Path:
-    root = tmp_path_factory.mktemp("train_cache")
-    return build(make_raw_suite(root / "raw", LENGTHS), root / "cache", tiny_encoders)
-
 
 def edited_copy(cache: Path, out: Path, edit) -> Path:
     """A cache sharing `cache`'s shards, with an edited manifest."""
@@ -307,7 +291,7 @@ def test_ddp_two_processes_match_one(cache_dir, tmp_path):
 def test_init_fine_tunes_and_refuses_other_encoders_or_schema(cache_dir, tmp_path):
     pretrained = train(tiny(cache_dir, tmp_path / "pre", max_steps=2, val_every=100))
     # a fine-tune cache: other episodes (other statistics), the same encoders
-    other = build(make_raw_suite(tmp_path / "raw2", [[17, 15, 21]], seed=1), tmp_path / "cache2",
+    other = build_train_cache(make_raw_suite(tmp_path / "raw2", [[17, 15, 21]], seed=1), tmp_path / "cache2",
                   {"image": open_cache(cache_dir).encoders["image"]["file"],
                    "text": open_cache(cache_dir).encoders["text"]["name"]})
     from training import Trainer

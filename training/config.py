@@ -1,6 +1,6 @@
 """The typed training configuration and its presets (`tiny`, `paper`, `paper-finetune`).
 
-DESIGN.md, "Training (paper settings)": pretrain on libero_90 for 30 epochs, per-GPU batch 40 x accumulation 2,
+docs/DESIGN.md, "Training (paper settings)": pretrain on libero_90 for 30 epochs, per-GPU batch 40 x accumulation 2,
 lr 1e-4, cosine, 1 warmup epoch; fine-tune with 32 x 2 per GPU, lr 1e-4, bf16, loss weights 0.1 / 0.001. The
 paper ran 8 GPUs, so its presets state the global batch (640, 512) rather than the accumulation: the
 accumulation follows from the micro-batch and the world size, and one GPU trains with the paper's batch and
@@ -137,7 +137,7 @@ PRESETS = {
     "tiny": TrainConfig(model="tiny", epochs=4, batch_size=4, lr=1e-3, warmup_steps=2, workers=0, log_every=1,
                         val_every=20, save_every=20, val_batches=4),
     # The CPU demo (make demo): one task's scripted demonstrations, 12000 steps of the demo network on two cores.
-    # State noise: without it the policy imitated from the eef state alone and failed on new init states.
+    # State noise: without it a policy trained on this few demonstrations can imitate from the eef state alone.
     "demo": TrainConfig(model="demo", max_steps=12000, batch_size=32, lr=1e-3, warmup_steps=2, workers=0,
                         state_noise=0.5, log_every=50, val_every=500, save_every=1000, val_batches=4),
     # The paper's 40 x 2 x 8 GPUs and 32 x 2 x 8 GPUs: on fewer GPUs the accumulation grows, the lr stays.

@@ -1,5 +1,5 @@
 """Windows over one or more caches, and the datasets that turn them into batches (docs/ARCHITECTURE.md,
-"Observation / batch contract"). DESIGN.md, "Window": context u .. u+C-1, current step i = u+C-1, actions
+"Observation / batch contract"). docs/DESIGN.md, "Window": context u .. u+C-1, current step i = u+C-1, actions
 a_i .. a_{i+H-1}, RGB targets at i+H. Windows are derived from episode lengths, so any C and H work on any cache."""
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from cache_schemas import Cache, CacheError, open_cache, v2
 from common.window import CONTEXT_STEPS, HORIZON
 
 NORMALIZED_STATS = ("action", "state_ee", "state_gripper", "state_joint")
-# Small arrays: a Zarr read costs ~1-2 ms whatever its size, so window mode reads them once per episode and
-# process (~60 bytes a frame: 40 MB for all of libero_90) instead of once per window.
+# Small arrays: a Zarr read has a fixed cost far above these arrays' bytes, so window mode reads them once per
+# episode and process (~60 bytes a frame: 40 MB for all of libero_90) instead of once per window.
 LOW_DIM = ("state/ee", "state/gripper", "action")
 
 
@@ -133,8 +133,8 @@ def pooled_stats(caches: Sequence[Cache]) -> dict:
 class HostMemory:
     """Recycled CPU memory for batches: a buffer goes back to the pool when the last tensor viewing it is
     freed (torch.from_numpy keeps the array alive exactly that long), so reuse is never visible to a
-    consumer. Fresh memory costs a page fault per 4 KiB on first touch, which halved the loader's rate
-    here; CUDA's pinned memory is recycled by torch's caching host allocator instead."""
+    consumer. Fresh memory costs a page fault per 4 KiB on first touch, a large share of a batch's cost;
+    CUDA's pinned memory is recycled by torch's caching host allocator instead."""
 
     def __init__(self, keep: int = 16):
         self.keep, self.free, self.lock = keep, defaultdict(list), threading.Lock()

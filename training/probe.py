@@ -8,8 +8,8 @@ sensitivity of group G is
 
 over the position dims of the whole predicted chunk, with the same sampling noise in both predictions. About 1:
 the actions follow that input as far as the labels differ; about 0: the input is ignored. Swapping everything
-gives the reference row. A policy that imitates from the state alone (seen on the demo with few
-demonstrations) shows state ~1 and both cameras ~0.
+gives the reference row. A policy that imitates from the state alone (which few demonstrations
+allow) shows state ~1 and both cameras ~0.
 """
 
 from __future__ import annotations
