@@ -18,16 +18,16 @@ import errno
 import json
 import os
 import shutil
-from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
 import torch
 
 from cache_schemas import v1, v2
 from cache_schemas.validate import data_files
+from common.threads import ordered_map
 from common.errors import UserError
 from pipeline.encoders import ImageEncoder
 from pipeline.plan import EpisodePlan
@@ -107,16 +107,6 @@ def _stored_tokens(tokens: torch.Tensor, token_dtype: str) -> dict[str, np.ndarr
     return out
 
 
-def _prefetch(fn: Callable, items: Iterator, pool: ThreadPoolExecutor, depth: int) -> Iterator:
-    pending: deque = deque()
-    for item in items:
-        pending.append(pool.submit(fn, item))
-        if len(pending) >= depth:
-            yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
-
-
 def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], source: Source,
                 encoder: ImageEncoder, batch_size: int, dims: dict, on_frames: Callable[[int], None] = lambda n: None,
                 prep_threads: int = 2) -> None:
@@ -158,7 +148,7 @@ def _write(tmp: Path, episodes: list[EpisodePlan], source: Source, encoder: Imag
         for name, x in chunk.items():
             arrays[name][start:start + count] = x[:count]
 
-    with ThreadPoolExecutor(prep_threads) as prep_pool, ThreadPoolExecutor(1) as write_pool:
+    with ThreadPoolExecutor(1) as write_pool:
         last_write = None
 
         def flush(upto: int):
@@ -172,7 +162,8 @@ def _write(tmp: Path, episodes: list[EpisodePlan], source: Source, encoder: Imag
             written, buffered = written + upto, buffered - upto
 
         batches = _segments(episodes, source, batch_size, low_dim)
-        for images, target_p, target_w in _prefetch(_prepare, batches, prep_pool, depth=prep_threads + 1):
+        for images, target_p, target_w in ordered_map(_prepare, batches, prep_threads, ahead=prep_threads + 1,
+                                                      name="preprocess"):
             stored = _stored_tokens(encoder.encode(images), token_dtype)
             b = len(target_p)
             for name, x in (*stored.items(), ("rgb_target/primary", target_p), ("rgb_target/wrist", target_w)):

@@ -25,7 +25,8 @@ from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, Trainer, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
 from training.data import Geometry, HostMemory, WindowBatches, WindowIndex, pooled_stats, read_episode
-from training.loader import bytes_per_window, micro_batches, ordered_map
+from common.threads import ordered_map
+from training.loader import bytes_per_window, micro_batches
 from training.order import DataOrder
 
 def edited_copy(cache: Path, out: Path, edit) -> Path:

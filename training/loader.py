@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import os
 import time
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from functools import partial
-from typing import Callable, Iterable, Iterator
+from typing import Iterator
 
 import numpy as np
 import torch
 
+from common.threads import ordered_map
 from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex, read_episode
 from training.order import DataOrder
 
@@ -37,26 +36,6 @@ Batch = dict[str, torch.Tensor]
 # network's and the optimizer's (device) or the page cache's and other processes' (host).
 AUTO_DEVICE_SHARE = 0.5
 AUTO_HOST_SHARE = 0.5
-
-
-def ordered_map(fn: Callable, items: Iterable, threads: int, ahead: int) -> Iterator:
-    """`fn` over `items` in `threads` threads, at most `ahead` calls in flight, results in item order (with
-    threads=0, in the caller). An exception in `fn` is raised at its item."""
-    if threads == 0:
-        yield from map(fn, items)
-        return
-    with ThreadPoolExecutor(threads, thread_name_prefix="loader") as pool:
-        pending: deque = deque()
-        try:
-            for item in items:
-                pending.append(pool.submit(fn, item))
-                if len(pending) >= max(1, ahead):
-                    yield pending.popleft().result()
-            while pending:
-                yield pending.popleft().result()
-        finally:  # the consumer stopped early: drop what has not started
-            for future in pending:
-                future.cancel()
 
 
 def _chunks(windows, size: int) -> list:
