@@ -7,14 +7,13 @@ never leaves a half-written file under the real name.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
-from typing import Any, Callable, Optional, Union
+from typing import Any, Optional, Union
 
 from safetensors.torch import load_file, save_file
 
 from common.errors import UserError
+from common.files import atomic_write
 
 from .config import WorldDiTConfig
 from .policy import WorldDiTPolicy
@@ -45,18 +44,7 @@ def resolve_checkpoint(path: Union[str, Path]) -> Path:
                                 f"RUN/{CHECKPOINTS}/{STEP_PREFIX}N")
 
 
-def _atomic_write(path: Path, write: Callable[[str], None]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
-def _write_json(data: dict[str, Any], tmp: str) -> None:
+def _write_json(data: dict[str, Any], tmp: Path) -> None:
     with open(tmp, "w") as f:
         json.dump(data, f, indent=2)
 
@@ -68,8 +56,8 @@ def save_policy(policy: WorldDiTPolicy, directory: Union[str, Path], extra: Opti
     meta = {"format": FORMAT, "version": VERSION, "model": policy.config.to_dict(), "stats": policy.stats,
             **(extra or {})}
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    _atomic_write(directory / WEIGHTS, lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
-    _atomic_write(directory / CONFIG, lambda tmp: _write_json(meta, tmp))
+    atomic_write(directory / WEIGHTS, lambda tmp: save_file(tensors, str(tmp), metadata={"format": FORMAT}))
+    atomic_write(directory / CONFIG, lambda tmp: _write_json(meta, tmp))
 
 
 def load_policy(directory: Union[str, Path], device: str = "cpu") -> tuple[WorldDiTPolicy, dict[str, Any]]:

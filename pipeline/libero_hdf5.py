@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 
 from cache_schemas.v1 import task_name
+from common.files import atomic_write
 from pipeline.sources import DemoArrays, EpisodeRef, SourceFormatError, SourceTask
 from simulator.protocol import IMAGE_CONVENTION as RENDERED_CONVENTION
 
@@ -57,28 +58,28 @@ _OBS_FIELDS = ("agentview_rgb", "eye_in_hand_rgb", "ee_states", "ee_pos", "ee_or
 def write_libero_file(path: Path, demos: list[RawDemo], *, env_name: str, problem_info: dict, bddl_file_name: str,
                       bddl_file_content: str, env_args: dict, image_convention: str = "opengl") -> None:
     """Write `demos` as one task file in LIBERO's layout (float arrays as float64, like the released data)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    with h5py.File(tmp, "w") as f:
-        data = f.create_group("data")
-        data.attrs.update({
-            "env_name": env_name, "problem_info": json.dumps(problem_info),
-            "macros_image_convention": image_convention, "bddl_file_name": bddl_file_name,
-            "bddl_file_content": bddl_file_content, "env_args": json.dumps(env_args),
-            "num_demos": len(demos), "total": int(sum(len(d.actions) for d in demos)),
-        })
-        for i, demo in enumerate(demos):
-            g = data.create_group(f"demo_{i}")
-            obs = g.create_group("obs")
-            for name in _OBS_FIELDS:
-                obs.create_dataset(name, data=_as_stored(getattr(demo, name)))
-            for name in ("actions", "states", "robot_states"):
-                g.create_dataset(name, data=_as_stored(getattr(demo, name)))
-            g.create_dataset("rewards", data=np.asarray(demo.rewards, np.uint8))
-            g.create_dataset("dones", data=np.asarray(demo.dones, np.uint8))
-            g.attrs.update({"num_samples": len(demo.actions), "init_state": np.asarray(demo.init_state, np.float64),
-                            "model_file": demo.model_file})
-    tmp.replace(path)  # a crash never leaves a file that looks complete
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            data.attrs.update({
+                "env_name": env_name, "problem_info": json.dumps(problem_info),
+                "macros_image_convention": image_convention, "bddl_file_name": bddl_file_name,
+                "bddl_file_content": bddl_file_content, "env_args": json.dumps(env_args),
+                "num_demos": len(demos), "total": int(sum(len(d.actions) for d in demos)),
+            })
+            for i, demo in enumerate(demos):
+                g = data.create_group(f"demo_{i}")
+                obs = g.create_group("obs")
+                for name in _OBS_FIELDS:
+                    obs.create_dataset(name, data=_as_stored(getattr(demo, name)))
+                for name in ("actions", "states", "robot_states"):
+                    g.create_dataset(name, data=_as_stored(getattr(demo, name)))
+                g.create_dataset("rewards", data=np.asarray(demo.rewards, np.uint8))
+                g.create_dataset("dones", data=np.asarray(demo.dones, np.uint8))
+                g.attrs.update({"num_samples": len(demo.actions), "model_file": demo.model_file,
+                                "init_state": np.asarray(demo.init_state, np.float64)})
+
+    atomic_write(Path(path), write)  # a crash never leaves a file that looks complete
 
 
 def _as_stored(x: np.ndarray) -> np.ndarray:
@@ -258,12 +259,14 @@ def write_frames_file(path: Path, frames: dict[str, np.ndarray], *, image_conven
     path = Path(path)
     if not path.name.endswith(FRAMES_SUFFIX):
         raise ValueError(f"{path}: a frames file's name ends with {FRAMES_SUFFIX}")
-    tmp = path.with_name(path.name + ".partial")
-    with h5py.File(tmp, "w") as f:
-        for key in FRAME_KEYS:
-            f.create_dataset(key, data=np.asarray(frames[key], np.uint8), chunks=(1, *frames[key].shape[1:]))
-        f.attrs.update({"macros_image_convention": image_convention, "info": json.dumps(attrs)})
-    tmp.replace(path)
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            for key in FRAME_KEYS:
+                f.create_dataset(key, data=np.asarray(frames[key], np.uint8), chunks=(1, *frames[key].shape[1:]))
+            f.attrs.update({"macros_image_convention": image_convention, "info": json.dumps(attrs)})
+
+    atomic_write(path, write)
 
 
 def read_frames_file(path: Path) -> tuple[dict[str, np.ndarray], str]:

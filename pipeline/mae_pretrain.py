@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from torch import nn
 from common.progress import progress
 
 from common.devices import resolve_device
+from common.files import atomic_write
 from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, read_frames_file
 from pipeline.preprocess import TARGET_PATCH_DIM, normalize_patches, patchify, preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
@@ -145,9 +145,8 @@ def pretrain_encoder(cfg: MAEConfig) -> Path:
         if step % 20 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    save_file({k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}, str(tmp))
-    os.replace(tmp, out)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
+    atomic_write(out, lambda tmp: save_file(tensors, str(tmp)))
     summary = {"settings": settings, "frames": len(images), "first_loss": float(np.mean(losses[:20])),
                "final_loss": float(np.mean(losses[-20:])), "seconds": round(time.perf_counter() - start, 1)}
     record.write_text(json.dumps(summary, indent=1))
