@@ -11,18 +11,28 @@ import weakref
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
 
 from cache_schemas import Cache, CacheError, open_cache, v2
 from common.window import CONTEXT_STEPS, HORIZON
+from model.batch import ACTIONS, PRIMARY_TOKENS, RGB_TARGET, STATE_EE, STATE_GRIPPER, TEXT_EMBEDS, WRIST_TOKENS
 
 NORMALIZED_STATS = ("action", "state_ee", "state_gripper", "state_joint")
 # Small arrays: a Zarr read has a fixed cost far above these arrays' bytes, so window mode reads them once per
 # episode and process (~60 bytes a frame: 40 MB for all of libero_90) instead of once per window.
 LOW_DIM = ("state/ee", "state/gripper", "action")
+
+
+class FrameRead(NamedTuple):
+    """One cache array's frames in a window: `count` frames from `offset` past the window start u."""
+
+    array: str  # cache array, e.g. "image_tokens/primary"
+    key: str  # the batch key it fills (the two RGB halves are joined into RGB_TARGET later)
+    offset: int
+    count: int
 
 
 @dataclass(frozen=True)
@@ -54,17 +64,19 @@ class Geometry:
         """The first frame `read_episode` keeps of an array read at `offset` (Geometry.reads())."""
         return max(0, self.first_start + offset)
 
-    def reads(self) -> list[tuple[str, str, int, int]]:
-        """(cache array, batch key, first frame relative to the window start u, number of frames)."""
+    def reads(self) -> list[FrameRead]:
+        """What a window reads of each cache array, relative to its start u."""
         c, h = self.context_steps, self.horizon
-        return [("image_tokens/primary", "primary_tokens", 0, c), ("image_tokens/wrist", "wrist_tokens", 0, c),
-                ("state/ee", "state_ee", 0, c), ("state/gripper", "state_gripper", 0, c),
-                ("action", "actions", c - 1, h),
-                ("rgb_target/primary", "rgb_primary", c + h - 1, 1), ("rgb_target/wrist", "rgb_wrist", c + h - 1, 1)]
+        return [FrameRead("image_tokens/primary", PRIMARY_TOKENS, 0, c),
+                FrameRead("image_tokens/wrist", WRIST_TOKENS, 0, c),
+                FrameRead("state/ee", STATE_EE, 0, c), FrameRead("state/gripper", STATE_GRIPPER, 0, c),
+                FrameRead("action", ACTIONS, c - 1, h),
+                FrameRead("rgb_target/primary", "rgb_primary", c + h - 1, 1),
+                FrameRead("rgb_target/wrist", "rgb_wrist", c + h - 1, 1)]
 
     def ranges(self, first: int, stop: int) -> dict[str, tuple[int, int]]:
         """Frame range of each array covering the windows with starts first .. stop-1."""
-        return {a: (first + o, stop - 1 + o + n) for a, _, o, n in self.reads()}
+        return {r.array: (first + r.offset, stop - 1 + r.offset + r.count) for r in self.reads()}
 
     def starts(self, length: int) -> np.ndarray:
         return np.arange(self.first_start, max(self.first_start, length - self.span + 1), dtype=np.int64)
@@ -162,10 +174,10 @@ class WindowIndex:
 
     def __init__(self, caches: Sequence[Cache], geometry: Geometry):
         self.caches, self.geometry = list(caches), geometry
-        self.scaled = [a for a, *_ in geometry.reads() if a.startswith("image_tokens/")
+        self.scaled = [r.array for r in geometry.reads() if r.array.startswith("image_tokens/")
                        and self.caches[0].token_dtype == "int8"]
-        self.reads = [*geometry.reads(), *((v2.scales_name(a), f"{key}_scales", o, n)
-                                           for a, key, o, n in geometry.reads() if a in self.scaled)]
+        self.reads = [*geometry.reads(), *(FrameRead(v2.scales_name(r.array), f"{r.key}_scales", r.offset, r.count)
+                                           for r in geometry.reads() if r.array in self.scaled)]
         self.preprocessing = self.caches[0].manifest["preprocessing"]
         cols = {k: [] for k in ("cache", "episode_index", "length", "task_index", "split")}
         for ci, c in enumerate(self.caches):
@@ -206,8 +218,8 @@ class WindowIndex:
         out = dict(batch)
         for key in [k for k in batch if f"{k}_scales" in batch]:
             out[key] = v2.dequantize_tokens(out[key], out.pop(f"{key}_scales")).to(torch.float16)
-        if "rgb_target" in out and out["rgb_target"].dtype == torch.uint8:
-            out["rgb_target"] = v2.normalize_targets(out["rgb_target"], self.preprocessing).to(torch.float16)
+        if RGB_TARGET in out and out[RGB_TARGET].dtype == torch.uint8:
+            out[RGB_TARGET] = v2.normalize_targets(out[RGB_TARGET], self.preprocessing).to(torch.float16)
         return out
 
     def low_dim(self, ep: int) -> dict[str, np.ndarray]:
@@ -224,7 +236,8 @@ class WindowIndex:
     def frame_fields(self) -> dict[str, tuple[tuple, torch.dtype]]:
         """(shape, dtype) of one stored frame of each array a window reads."""
         specs, dims = self.caches[0].specs, {**self.caches[0].dims, "F": 1}
-        return {a: (v2.concrete_shape(specs[a], dims)[1:], getattr(torch, specs[a].dtype)) for a, *_ in self.reads}
+        return {r.array: (v2.concrete_shape(specs[r.array], dims)[1:], getattr(torch, specs[r.array].dtype))
+                for r in self.reads}
 
     def frame_bytes(self) -> dict[str, int]:
         """Bytes per frame of each array a window reads."""
@@ -250,13 +263,13 @@ class WindowBatches:
     def sample_fields(self) -> dict[str, tuple[tuple, torch.dtype]]:
         """Batch key -> (shape of one sample, dtype)."""
         fields = {}
-        for a, key, _, n in self.index.reads:
-            shape, dtype = self.frame[a]
-            if key in TARGET_HALVES:
-                fields["rgb_target"] = ((2 * shape[0], *shape[1:]), dtype)
+        for r in self.index.reads:
+            shape, dtype = self.frame[r.array]
+            if r.key in TARGET_HALVES:
+                fields[RGB_TARGET] = ((2 * shape[0], *shape[1:]), dtype)
             else:
-                fields[key] = ((n, *shape), dtype)
-        return fields | {"text_embeds": self.text}
+                fields[r.key] = ((r.count, *shape), dtype)
+        return fields | {TEXT_EMBEDS: self.text}
 
     def empty(self, n: int, pin: bool = False) -> dict[str, torch.Tensor]:
         fields = self.sample_fields().items()
@@ -267,10 +280,10 @@ class WindowBatches:
     def slots(self, arrays: dict[str, np.ndarray], j: int) -> dict[str, np.ndarray]:
         """Geometry.reads() key -> where window j of a batch (as numpy views) keeps those frames."""
         out = {}
-        for _, key, _, _ in self.index.reads:
+        for key in (r.key for r in self.index.reads):
             if key in TARGET_HALVES:
-                r, h = arrays["rgb_target"].shape[1] // 2, TARGET_HALVES[key]
-                out[key] = arrays["rgb_target"][j:j + 1, h * r:(h + 1) * r].reshape(1, r, -1)
+                r, h = arrays[RGB_TARGET].shape[1] // 2, TARGET_HALVES[key]
+                out[key] = arrays[RGB_TARGET][j:j + 1, h * r:(h + 1) * r].reshape(1, r, -1)
             else:
                 out[key] = arrays[key][j]
         return out
@@ -279,13 +292,13 @@ class WindowBatches:
         """The micro-batch of window ids `windows`, read from the cache (the LOW_DIM arrays from the memo)."""
         def read(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
             low = self.index.low_dim(ep)
-            for a, key, o, n in self.index.reads:
-                lo, hi, pad = self.index.geometry.clamp(u + o, n)
-                if a in low:
-                    np.copyto(slots[key][pad:], low[a][lo:hi])
+            for r in self.index.reads:
+                lo, hi, pad = self.index.geometry.clamp(u + r.offset, r.count)
+                if r.array in low:
+                    np.copyto(slots[r.key][pad:], low[r.array][lo:hi])
                 else:
-                    self.index.read(ep, a, lo, hi, out=slots[key][pad:])
-                repeat_first(slots[key], pad)
+                    self.index.read(ep, r.array, lo, hi, out=slots[r.key][pad:])
+                repeat_first(slots[r.key], pad)
         return self._assemble(windows, pin, read)
 
     def cut(self, windows: Sequence[int], episodes: dict[int, dict[str, torch.Tensor]], pin: bool = False
@@ -293,10 +306,11 @@ class WindowBatches:
         """The micro-batch of `windows` cut from buffered episodes (`read_episode` items): one copy per array
         and window. numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)."""
         def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
-            for a, key, o, n in self.index.reads:
-                (lo, hi, pad), base = self.index.geometry.clamp(u + o, n), self.index.geometry.buffer_start(o)
-                np.copyto(slots[key][pad:], episodes[ep][a][lo - base:hi - base].numpy())
-                repeat_first(slots[key], pad)
+            for r in self.index.reads:
+                (lo, hi, pad), base = self.index.geometry.clamp(u + r.offset, r.count), \
+                    self.index.geometry.buffer_start(r.offset)
+                np.copyto(slots[r.key][pad:], episodes[ep][r.array][lo - base:hi - base].numpy())
+                repeat_first(slots[r.key], pad)
         return self._assemble(windows, pin, copy)
 
     def take(self, windows: Sequence[int], frames: dict[str, np.ndarray], first: np.ndarray, pin: bool = False
@@ -306,10 +320,10 @@ class WindowBatches:
         window (numpy's, as in `cut`: a gather by index fanned out to torch's thread pool ran several times
         slower on a loaded CPU)."""
         def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
-            for a, key, o, n in self.index.reads:
-                lo, hi, pad = self.index.geometry.clamp(u + o, n)
-                np.copyto(slots[key][pad:], frames[a][first[ep] + lo:first[ep] + hi])
-                repeat_first(slots[key], pad)
+            for r in self.index.reads:
+                lo, hi, pad = self.index.geometry.clamp(u + r.offset, r.count)
+                np.copyto(slots[r.key][pad:], frames[r.array][first[ep] + lo:first[ep] + hi])
+                repeat_first(slots[r.key], pad)
         return self._assemble(windows, pin, copy)
 
     def _assemble(self, windows: Sequence[int], pin: bool, copy_window) -> dict[str, torch.Tensor]:
@@ -319,7 +333,7 @@ class WindowBatches:
         for j, w in enumerate(windows):
             ep = int(self.index.window_episode[w])
             copy_window(ep, int(self.index.window_start[w]), self.slots(arrays, j))
-            arrays["text_embeds"][j] = self.index.text_embeds(ep)
+            arrays[TEXT_EMBEDS][j] = self.index.text_embeds(ep)
         return batch if self.raw else self.index.decode(batch)
 
 

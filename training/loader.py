@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from common.threads import ordered_map
+from model.batch import RGB_TARGET, TEXT_EMBEDS
 from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex, read_episode
 from training.order import DataOrder
 
@@ -128,17 +129,17 @@ class Preloaded:
         first = torch.from_numpy(self.first[ep]).to(self.device)[:, None]
         u = torch.from_numpy(index.window_start[windows]).to(self.device)[:, None]
         batch, targets = {}, [None, None]
-        for a, key, o, n in index.reads:
-            shape, dtype = self.fields[a]
+        for r in index.reads:
+            shape, _ = self.fields[r.array]
             # frames before a start-padded window's episode are its first frame (Geometry.clamp)
-            rows = (first + (u + o + torch.arange(n, device=self.device)).clamp_min(0)).reshape(-1)
-            x = self.store[a].index_select(0, rows).reshape(b, n, *shape)
-            if key in TARGET_HALVES:
-                targets[TARGET_HALVES[key]] = x[:, 0]
+            rows = (first + (u + r.offset + torch.arange(r.count, device=self.device)).clamp_min(0)).reshape(-1)
+            x = self.store[r.array].index_select(0, rows).reshape(b, r.count, *shape)
+            if r.key in TARGET_HALVES:
+                targets[TARGET_HALVES[r.key]] = x[:, 0]
             else:
-                batch[key] = x
-        batch["rgb_target"] = torch.cat(targets, dim=1)
-        batch["text_embeds"] = self.text[torch.from_numpy(ep).to(self.device)]
+                batch[r.key] = x
+        batch[RGB_TARGET] = torch.cat(targets, dim=1)
+        batch[TEXT_EMBEDS] = self.text[torch.from_numpy(ep).to(self.device)]
         return batch
 
 
@@ -203,7 +204,7 @@ def bytes_per_window(index: WindowIndex, mode: str) -> float:
     eps = index.episodes_of("train")
     windows = float(index.windows_per_episode[eps].sum())
     if mode == "window":  # image tokens and targets per window, LOW_DIM arrays once per episode
-        per_window = sum(frame[a] * n for a, _, _, n in index.reads if a not in LOW_DIM)
+        per_window = sum(frame[r.array] * r.count for r in index.reads if r.array not in LOW_DIM)
         return per_window + sum(frame[a] for a in LOW_DIM) * index.episodes["length"][eps].sum() / windows
     return sum(frame[a] * (hi - lo) for ep in eps
                for a, (lo, hi) in index.ranges(0, int(index.windows_per_episode[ep])).items()) / windows

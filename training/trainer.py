@@ -23,6 +23,7 @@ from common.devices import resolve_device
 from common.distributed import Dist
 from common.interrupt import DeferredInterrupt
 from common.progress import progress
+from model.batch import RGB_TARGET
 from model.config import PRESETS, WorldDiTConfig
 from model.policy import WorldDiTPolicy
 from training.checkpoint import (CheckpointError, latest_checkpoint, load_checked, load_train_state,
@@ -196,7 +197,7 @@ class Trainer:
         (normalized targets, float tokens): the bytes that cross are the stored ones."""
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         if self.rgb_keep is not None:
-            batch["rgb_target"] = batch["rgb_target"][:, self.rgb_keep]
+            batch[RGB_TARGET] = batch[RGB_TARGET][:, self.rgb_keep]
         return self.index.decode(batch)
 
     def _generator(self, *key: int) -> torch.Generator:
