@@ -283,17 +283,34 @@ class Trainer:
             dist.destroy_process_group()
         raise KeyboardInterrupt
 
+    def _start_run(self) -> MetricsLog:
+        """Rank 0: the run folder with its config, the metrics log (trimmed to the step resumed from), the plan."""
+        cfg = self.cfg
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        (cfg.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        print(self.plan(), flush=True)
+        if not len(self.index.windows("val")):
+            print("[train] the caches' val split has no windows: no validation loss will be logged (build the "
+                  "cache with a larger --val-fraction to have one)", flush=True)
+        return MetricsLog(cfg.out, resume_step=self.step)
+
+    def _metrics(self, since: list[torch.Tensor], elapsed: float, epoch: int, validate: bool) -> dict:
+        """The log row of the steps since the last one, averaged over ranks; validation losses when due."""
+        mean = torch.stack(since).mean(0)
+        if self.dist.world > 1:
+            dist.all_reduce(mean)
+            mean /= self.dist.world
+        global_batch = self.cfg.batch_size * self.cfg.grad_accum * self.dist.world
+        row = {"step": self.step, "epoch": epoch, **dict(zip(LOSSES, mean[:3].tolist())),
+               "grad_norm": mean[3].item(), "lr": self.scheduler.get_last_lr()[0],
+               "samples_per_s": len(since) * global_batch / elapsed, **self.grad_shares}
+        if self.dist.main and validate:
+            row |= self.validate() or {}
+        return row
+
     def run(self) -> Path:
         cfg, main = self.cfg, self.dist.main
-        global_batch = cfg.batch_size * cfg.grad_accum * self.dist.world
-        if main:
-            cfg.out.mkdir(parents=True, exist_ok=True)
-            (cfg.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-            log = MetricsLog(cfg.out, resume_step=self.step)
-            print(self.plan(), flush=True)
-            if not len(self.index.windows("val")):
-                print("[train] the caches' val split has no windows: no validation loss will be logged (build the "
-                      "cache with a larger --val-fraction to have one)", flush=True)
+        log = self._start_run() if main else None
         bar = progress(total=self.total_steps, initial=self.step, desc="train", unit="step", disable=not main,
                        dynamic_ncols=True)
         pin = self.device.type == "cuda"
@@ -310,16 +327,7 @@ class Trainer:
                 done = self.step == self.total_steps
                 val = self.step % cfg.val_every == 0 or done
                 if self.step % cfg.log_every == 0 or val:
-                    mean = torch.stack(since).mean(0)
-                    if self.dist.world > 1:
-                        dist.all_reduce(mean)
-                        mean /= self.dist.world
-                    elapsed = time.perf_counter() - t0
-                    row = {"step": self.step, "epoch": epoch, **dict(zip(LOSSES, mean[:3].tolist())),
-                           "grad_norm": mean[3].item(), "lr": self.scheduler.get_last_lr()[0],
-                           "samples_per_s": len(since) * global_batch / elapsed, **self.grad_shares}
-                    if main and val:
-                        row |= self.validate() or {}
+                    row = self._metrics(since, time.perf_counter() - t0, epoch, validate=val)
                     if main:
                         log.write(row)
                         bar.set_postfix(loss=f"{row['loss']:.4f}", act=f"{row['loss_action']:.4f}",
