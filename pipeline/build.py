@@ -17,7 +17,7 @@ from cache_schemas.validate import CacheError
 from common.devices import resolve_device
 from common.distributed import Dist
 from common.errors import UserError
-from common.files import atomic_write, atomic_write_text, sha256_file
+from common.files import atomic_write, atomic_write_text, sha256_file, temporary_name
 from common.records import describe_differences
 from pipeline import encoders as enc
 from pipeline.plan import EpisodePlan, plan_cache
@@ -263,12 +263,37 @@ def _write_parquet(path: Path, columns: dict) -> None:
 
 
 def _finalize(cfg: CacheConfig, out: Path, tasks, episodes: list[EpisodePlan], text, record: dict) -> None:
-    import zarr
-
+    """Once every shard is complete: the tables, the text embeddings, the statistics, and the manifest last (the
+    commit: a cache without one is unfinished)."""
     missing = [ep.shard for ep in episodes if not shard_is_complete(out / v1.SHARDS / v1.shard_name(ep.shard))]
     if missing:
-        raise RuntimeError(f"shards {sorted(set(missing))} are not complete; run the same command again")
-    e = {
+        raise CacheError(f"shards {sorted(set(missing))} are not complete; run the same command again")
+    e, w = _episode_table(tasks, episodes), _window_table(episodes)
+    instructions = [t.instruction for t in tasks]
+    _write_text_embeddings(out, text.encode(instructions).cpu().numpy().astype(np.float32))
+    _write_parquet(out / v1.EPISODES, e)
+    _write_parquet(out / v1.WINDOWS, w)
+    _write_parquet(out / v1.TASKS, {"task_index": np.arange(len(tasks), dtype=np.int64), "instruction": instructions})
+
+    counts = {"tasks": len(tasks), "episodes": len(episodes), "frames": int(e["length"].sum()),
+              "windows": len(w["window_index"]), "shards": int(e["shard"].max()) + 1,
+              "train_episodes": e["split"].count("train"), "val_episodes": e["split"].count("val"),
+              "train_windows": w["split"].count("train"), "val_windows": w["split"].count("val")}
+    arrays = {s.name: [list(s.shape), s.dtype, s.codec] for s in v2.frame_arrays(record["options"]["token_dtype"])}
+    manifest = {"schema": v1.SCHEMA_NAME, "schema_version": v2.SCHEMA_VERSION, "suite": cfg.suite,
+                "encoders": record["encoders"], "preprocessing": record["preprocessing"],
+                "windows": record["windows"], "source": record["source"], "sources": record["sources"],
+                "counts": counts, "stats": _statistics(out, episodes),
+                "build": {**record["options"], "arrays": arrays}}
+    atomic_write_text(out / v1.MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
+    cache = open_cache(out)  # the reader's own check, before we call it done
+    _log(f"done: {out} ({counts['episodes']} episodes, {counts['frames']} frames, {counts['windows']} windows, "
+         f"{len(cache.instructions)} tasks)")
+
+
+def _episode_table(tasks, episodes: list[EpisodePlan]) -> dict:
+    """episodes.parquet's columns (v1.EPISODE_COLUMNS): where each episode's frames are and where it came from."""
+    return {
         "episode_index": np.array([ep.episode_index for ep in episodes], np.int64),
         "shard": np.array([ep.shard for ep in episodes], np.int64),
         "offset": np.array([ep.offset for ep in episodes], np.int64),
@@ -280,40 +305,28 @@ def _finalize(cfg: CacheConfig, out: Path, tasks, episodes: list[EpisodePlan], t
         "task_name": [tasks[ep.task_index].name for ep in episodes],
         "origin": [json.dumps(ep.origin, sort_keys=True) for ep in episodes],
     }
+
+
+def _window_table(episodes: list[EpisodePlan]) -> dict:
+    """windows.parquet's columns: the full windows of the paper's C and H (training derives its own)."""
     starts = [(ep, window_starts(ep.length)) for ep in episodes]
     w_ep = np.concatenate([np.full(len(s), ep.episode_index, np.int64) for ep, s in starts])
-    w = {"window_index": np.arange(len(w_ep), dtype=np.int64), "episode_index": w_ep,
-         "start": np.concatenate([s for _, s in starts]).astype(np.int64),
-         "split": [ep.split for ep, s in starts for _ in s]}
-    instructions = [t.instruction for t in tasks]
-    embeds = text.encode(instructions).cpu().numpy().astype(np.float32)
-    text_tmp = out / f".{v1.TEXT}.tmp-{os.getpid()}"
-    g = zarr.open_group(text_tmp, mode="w")
+    return {"window_index": np.arange(len(w_ep), dtype=np.int64), "episode_index": w_ep,
+            "start": np.concatenate([s for _, s in starts]).astype(np.int64),
+            "split": [ep.split for ep, s in starts for _ in s]}
+
+
+def _write_text_embeddings(out: Path, embeds: np.ndarray) -> None:
+    """text.zarr: one row per task, with its crc32c, written under a temporary name and renamed into place."""
+    import zarr
     from zarr.codecs import Crc32cCodec
 
-    g.create_array(v1.TEXT_ARRAY.name, data=embeds, chunks=embeds.shape, compressors=[Crc32cCodec()])
+    tmp = temporary_name(out / v1.TEXT)
+    zarr.open_group(tmp, mode="w").create_array(v1.TEXT_ARRAY.name, data=embeds, chunks=embeds.shape,
+                                                compressors=[Crc32cCodec()])
     if (out / v1.TEXT).exists():
         shutil.rmtree(out / v1.TEXT)
-    os.rename(text_tmp, out / v1.TEXT)
-    _write_parquet(out / v1.EPISODES, e)
-    _write_parquet(out / v1.WINDOWS, w)
-    _write_parquet(out / v1.TASKS, {"task_index": np.arange(len(tasks), dtype=np.int64), "instruction": instructions})
-
-    stats = _statistics(out, episodes)
-    counts = {"tasks": len(tasks), "episodes": len(episodes), "frames": int(e["length"].sum()),
-              "windows": len(w_ep), "shards": int(e["shard"].max()) + 1,
-              "train_episodes": e["split"].count("train"), "val_episodes": e["split"].count("val"),
-              "train_windows": w["split"].count("train"), "val_windows": w["split"].count("val")}
-    arrays = {s.name: [list(s.shape), s.dtype, s.codec] for s in v2.frame_arrays(record["options"]["token_dtype"])}
-    manifest = {"schema": v1.SCHEMA_NAME, "schema_version": v2.SCHEMA_VERSION, "suite": cfg.suite,
-                "encoders": record["encoders"], "preprocessing": record["preprocessing"],
-                "windows": record["windows"], "source": record["source"], "sources": record["sources"],
-                "counts": counts, "stats": stats,
-                "build": {**record["options"], "arrays": arrays}}
-    atomic_write_text(out / v1.MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))  # last: the commit
-    cache = open_cache(out)  # the reader's own check, before we call it done
-    _log(f"done: {out} ({counts['episodes']} episodes, {counts['frames']} frames, {counts['windows']} windows, "
-         f"{len(cache.instructions)} tasks)")
+    os.rename(tmp, out / v1.TEXT)
 
 
 def _statistics(out: Path, episodes: list[EpisodePlan]) -> dict:
