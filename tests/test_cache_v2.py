@@ -1,5 +1,5 @@
 """Cache format v2 and training from memory: exact uint8 targets, float16 and int8 tokens against the
-DESIGN.md reference, the trainer's device-side decoding, preloaded == streamed weights, the disk checks
+docs/DESIGN.md reference, the trainer's device-side decoding, preloaded == streamed weights, the disk checks
 (projected-size refusal, ENOSPC mid-build and its resume) and `worlddit inspect`'s bytes per frame. CPU only."""
 
 from __future__ import annotations
