@@ -123,9 +123,11 @@ demo:
 	$(DEMO_EVAL) --first-init 0 --episodes-per-task $(DEMO_SEEN) --out $(DEMO)/eval_seen
 	@echo "videos: $(DEMO)/eval_heldout/videos/"
 
+# BENCH_FRAMES=DIR: rendered LIBERO frames (`worlddit demo-frames`) for the cache format's compression figures.
 bench:
 	$(PYTHON) bench/cache_build.py
 	$(PYTHON) bench/sampler.py
 	$(PYTHON) bench/train_throughput.py
 	$(PYTHON) bench/eval_throughput.py
 	$(PYTHON) bench/decode.py
+	$(PYTHON) bench/cache_format.py $(if $(BENCH_FRAMES),--frames $(BENCH_FRAMES))

@@ -43,7 +43,8 @@ generate_default_cfgs({BENCH_VIT: {"num_classes": 0, "input_size": (3, 224, 224)
 @register_model
 def vit_embed768_patch16_224(pretrained: bool = False, **kwargs) -> VisionTransformer:
     return build_model_with_cfg(VisionTransformer, BENCH_VIT, pretrained,
-                                **{**dict(patch_size=16, embed_dim=768, depth=0, num_heads=12, num_classes=0), **kwargs})
+                                **{**dict(patch_size=16, embed_dim=768, depth=0, num_heads=12, num_classes=0),
+                                   **kwargs})
 
 
 def make_cache(work: Path, episodes: int, length: int) -> Path:
@@ -72,9 +73,10 @@ class OnlineBatches:
         """Preprocessed (N, 3, 224, 224) images of both cameras at `frames` relative to each window start."""
         out = []
         for cam in (1, 2):
-            per = [preprocess_frames(self.raw[int(self.index.window_episode[w])][cam]
-                                     [self.index.window_start[w] + frames.start:self.index.window_start[w] + frames.stop],
-                                     self.raw[int(self.index.window_episode[w])][0]) for w in windows]
+            per = []
+            for w in windows:
+                episode, start = self.raw[int(self.index.window_episode[w])], self.index.window_start[w]
+                per.append(preprocess_frames(episode[cam][start + frames.start:start + frames.stop], episode[0]))
             out.append(torch.cat(per))
         return out[0], out[1]
 
@@ -236,7 +238,8 @@ def main() -> None:
     if "speedup" in r:
         rows += [("from the cache", f"{r['cache_samples_per_s']:10.3f} samples/s"),
                  ("online MAE encoding", f"{r['online_samples_per_s']:10.3f} samples/s"),
-                 ("speedup (measured)", f"{r['speedup']:10.3f} x"), ("speedup (FLOP counts)", f"{r['flop_speedup']:10.3f} x")]
+                 ("speedup (measured)", f"{r['speedup']:10.3f} x"),
+                 ("speedup (FLOP counts)", f"{r['flop_speedup']:10.3f} x")]
     if "raw_read_mb_per_s" in r:
         rows += [(f"raw shard read, {args.workers} readers", f"{r['raw_read_mb_per_s']:10.1f} MB/s")]
         for m in ("window", "episode"):
