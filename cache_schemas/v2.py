@@ -27,6 +27,9 @@ from cache_schemas import v1
 from cache_schemas.v1 import ArraySpec, concrete_shape
 
 SCHEMA_VERSION = 2
+# Versions whose caches give a policy the same inputs (version 2 changed how RGB targets are stored, not their
+# values): a checkpoint trained on any of them fits this code's caches.
+POLICY_INPUT_VERSIONS = (1, 2)
 TOKEN_DTYPES = ("float16", "int8")
 TOKEN_DTYPE_DEFAULT = "float16"
 TARGET_ZSTD_LEVEL = 3  # higher levels gain a few percent at several times the encoding cost

@@ -316,10 +316,16 @@ def test_init_fine_tunes_and_refuses_other_encoders_or_schema(cache_dir, tmp_pat
     (bad / "config.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="other frozen encoders.*image.checksum"):
         Trainer(tiny(cache_dir, tmp_path / "t1", init=bad))
-    meta["cache"]["schema_version"] = 1  # trained on a version-1 cache
+    meta["cache"]["schema_version"] = 0  # a cache whose inputs meant something else
     (bad / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="schema version 1"):
+    with pytest.raises(CheckpointError, match="schema version 0"):
         Trainer(tiny(cache_dir, tmp_path / "t2", init=bad))
+    v1_trained = tmp_path / "v1_trained"  # version 1 stored the same inputs: its checkpoints still fit
+    shutil.copytree(pretrained, v1_trained)
+    meta = json.loads((v1_trained / "config.json").read_text())
+    meta["cache"]["schema_version"] = 1
+    (v1_trained / "config.json").write_text(json.dumps(meta))
+    Trainer(tiny(cache_dir, tmp_path / "t3", init=v1_trained))
 
 
 def test_caches_of_another_schema_or_encoder_are_refused(cache_dir, tmp_path):

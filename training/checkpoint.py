@@ -17,7 +17,7 @@ from typing import Optional
 
 import torch
 
-from cache_schemas import SCHEMA_VERSION
+from cache_schemas import SCHEMA_VERSION, v2
 from common.errors import UserError
 from model.io import CHECKPOINTS, LAST, STEP_PREFIX, load_policy, save_policy
 from training.data import encoder_key
@@ -73,7 +73,7 @@ def load_checked(checkpoint: Path, encoders: dict):
         raise CheckpointError(f"{checkpoint}: not a policy checkpoint (no config.json)")
     policy, meta = load_policy(checkpoint)
     version = meta.get("cache", {}).get("schema_version")
-    if version != SCHEMA_VERSION:
+    if version not in v2.POLICY_INPUT_VERSIONS:
         raise CheckpointError(f"{checkpoint} was trained on cache schema version {version}; this code reads "
                               f"version {SCHEMA_VERSION}: its inputs would not mean the same")
     theirs, ours = encoder_key(meta["encoders"]), encoder_key(encoders)
