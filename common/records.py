@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
+
+from common.errors import ConfigError
 
 SHOWN = 5  # differences listed in a message; the rest are counted
 
@@ -35,3 +39,15 @@ def describe_differences(recorded: dict, requested: dict) -> str:
     diff = differences(recorded, requested)
     more = f"; and {len(diff) - SHOWN} more" if len(diff) > SHOWN else ""
     return "; ".join(diff[:SHOWN]) + more
+
+
+def refuse_other_settings(recorded: Path, settings: dict, keys: tuple[str, ...]) -> None:
+    """A run resumed in the folder of `recorded` (the JSON settings it was started with) must agree with it on
+    `keys`, or its results would mix with the earlier ones: a ConfigError naming each difference."""
+    if not recorded.exists():
+        return
+    old = json.loads(recorded.read_text())
+    changed = describe_differences({k: old.get(k) for k in keys}, {k: settings[k] for k in keys})
+    if changed:
+        raise ConfigError(f"--resume: {recorded.parent} was run with other settings ({changed}); its results "
+                          f"would mix with these: choose another --out")

@@ -19,7 +19,7 @@ import torch
 from common.distributed import Dist
 from common.errors import ConfigError, UserError
 from common.files import atomic_write_text, sha256_file
-from common.records import describe_differences
+from common.records import refuse_other_settings
 from evaluation.agent import Agent
 from evaluation.recording import open_recorders
 from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
@@ -241,12 +241,7 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
             raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
                               f"or choose another --out")
         return
-    if previous.exists():
-        old = json.loads(previous.read_text())
-        changed = describe_differences({k: old.get(k) for k in _RESUME_KEYS}, {k: settings[k] for k in _RESUME_KEYS})
-        if changed:
-            raise ConfigError(f"--resume: {out} was evaluated with other settings ({changed}); its results would "
-                              f"mix with these: choose another --out")
+    refuse_other_settings(previous, settings, _RESUME_KEYS)
 
 
 def _barrier(world_size: int) -> None:

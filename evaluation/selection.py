@@ -12,7 +12,6 @@ folder, so `resume` continues an interrupted selection exactly where it stopped.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Optional
 
 from common.distributed import Dist
 from common.errors import ConfigError
-from common.records import describe_differences
+from common.records import refuse_other_settings
 from evaluation.results import ResultsLog
 from evaluation.runner import EvalConfig, _write_json, evaluate
 from evaluation.workers import EnvFactory, SimulatorEnv
@@ -182,8 +181,4 @@ def _check_out_dir(out: Path, settings: dict, resume: bool) -> None:
             raise ConfigError(f"{out} already holds a selection: pass --resume to continue it, or choose another "
                               f"--out")
         return
-    if previous.exists():
-        old = json.loads(previous.read_text())
-        changed = describe_differences({k: old.get(k) for k in _RESUME_KEYS}, {k: settings[k] for k in _RESUME_KEYS})
-        if changed:
-            raise ConfigError(f"--resume: {out} was selected with other settings ({changed}); choose another --out")
+    refuse_other_settings(previous, settings, _RESUME_KEYS)
