@@ -2,7 +2,7 @@
 the manifest's keys, shard naming and the symbolic dimensions. The frame arrays of the current version (names,
 dtypes, codecs) are in cache_schemas/v2.py.
 
-docs/DESIGN.md, "Cache format (version 1)". Symbolic dimensions: F frames in a shard, T image tokens (1 + 196),
+docs/DESIGN.md, "Cache format (version 2)". Symbolic dimensions: F frames in a shard, T image tokens (1 + 196),
 D image token width, R kept RGB-target patches (64), Q patch size (768), E text embedding width.
 """
 
