@@ -255,3 +255,12 @@ def test_a_run_folder_with_a_dangling_last_means_its_newest_step(trained, tmp_pa
     newest = sorted((run_dir / "checkpoints").glob("step_*"))[-1]
     assert resolve_checkpoint(run_dir) == newest and resolve_checkpoint(run_dir / "checkpoints") == newest
     assert resolve_checkpoint(newest) == newest
+
+
+def test_dtype_auto_depends_on_the_device_type_alone(monkeypatch):
+    from pipeline.encoders import resolve_dtype
+
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)  # a CPU that could run bf16 fast
+    assert resolve_dtype("auto", torch.device("cpu")) == torch.float32
+    assert resolve_dtype("auto", torch.device("cuda", 0)) == torch.bfloat16
+    assert resolve_dtype("float16", torch.device("cpu")) == torch.float16
