@@ -32,6 +32,7 @@ class _Commands(TyperGroup):
 
     def main(self, args=None, *rest, **kwargs):
         self.argv = list(sys.argv[1:] if args is None else args)
+        self.debug = "--debug" in self.argv or bool(os.environ.get(DEBUG_ENV))
         return super().main(args, *rest, **kwargs)
 
     def invoke(self, ctx: typer.Context):
@@ -41,7 +42,7 @@ class _Commands(TyperGroup):
             command = f" {ctx.invoked_subcommand}" if ctx.invoked_subcommand else ""
             _fail(f"{e.format_message()} (see: worlddit{command} --help)", e.exit_code)
         except (UserError, FileNotFoundError, FileExistsError, NotADirectoryError) as e:
-            if os.environ.get(DEBUG_ENV):
+            if self.debug:
                 raise
             _fail(str(e), EXIT_REFUSED)
         except KeyboardInterrupt:
@@ -65,10 +66,9 @@ app = typer.Typer(cls=_Commands, add_completion=False, no_args_is_help=True, pre
 
 
 @app.callback()
-def _options(debug: bool = typer.Option(False, "--debug", help="Show a traceback with every error.")) -> None:
+def _options(debug: bool = typer.Option(False, "--debug", help=f"Show a traceback with every error (or set "
+                                        f"{DEBUG_ENV}=1).")) -> None:
     """WorldDiT: stage one `cache`, stage two `train`, stage three `eval` (each `--help` lists its options)."""
-    if debug:
-        os.environ[DEBUG_ENV] = "1"
 
 
 def _ints(csv: Optional[str]) -> Optional[List[int]]:
@@ -263,7 +263,7 @@ def params(
     from model.params import format_accounting, format_report, param_report
 
     train_presets = _train_presets()
-    network = train_presets[preset].model if preset in train_presets else preset
+    network = train_presets[preset].network.preset if preset in train_presets else preset
     config = _network_presets()[network]()
     report, rows = param_report(config), paper_accounting(config) if accounting else []
     if rows:
@@ -313,8 +313,8 @@ def train(
     log_every: Optional[int] = typer.Option(None, help="metrics.jsonl / TensorBoard every N steps."),
     device: Optional[str] = typer.Option(None, callback=_device, help=f"{DEVICE_NAMES} (torchrun: cuda:LOCAL_RANK)."),
     seed: Optional[int] = typer.Option(None),
-    context_steps: Optional[int] = typer.Option(None, help="C: observation steps per window (default 3)."),
-    horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default 7)."),
+    context_steps: Optional[int] = typer.Option(None, help="C: observation steps per window (default: the preset's)."),
+    horizon: Optional[int] = typer.Option(None, help="H: action chunk length (default: the preset's)."),
     state_noise: Optional[float] = typer.Option(
         None, help="Std of training-time noise on the standardized state inputs (0: off)."),
     rgb_patches: Optional[int] = typer.Option(

@@ -85,7 +85,7 @@ class OnlineBatches:
 
     def __next__(self) -> dict:
         batch = next(self.batches)  # low-dimensional arrays and text; the token and target fields are replaced
-        b, c, h = len(batch["actions"]), self.trainer.cfg.context_steps, self.trainer.cfg.horizon
+        b, c, h = len(batch["actions"]), self.trainer.cfg.network.context_steps, self.trainer.cfg.network.horizon
         windows = np.random.default_rng(0).choice(len(self.index.window_start), b)
         primary, wrist = self.images(windows, slice(0, c))
         tokens = self.encoder.encode(torch.cat([primary, wrist]).to(self.encoder.device)).to(torch.float16)
@@ -175,7 +175,7 @@ def training_rates(trainer: Trainer, raw: Path, args) -> dict:
     batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
     step_flops = flops(lambda: trainer.policy.compute_loss(batch)["loss"].backward())
     trainer.optimizer.zero_grad(set_to_none=True)
-    images = torch.zeros(2 * trainer.cfg.context_steps * args.batch_size, 3, 224, 224, device=trainer.device)
+    images = torch.zeros(2 * trainer.cfg.network.context_steps * args.batch_size, 3, 224, 224, device=trainer.device)
     encode_flops = flops(lambda: online.encoder.encode(images))
     return {"cache_samples_per_s": round(cache_sps, 3), "online_samples_per_s": round(online_sps, 3),
             "speedup": round(cache_sps / online_sps, 3),

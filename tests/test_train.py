@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 
 import cli
 from cache_schemas import CacheError, open_cache, v1
+from common.errors import ConfigError
 from conftest import build_train_cache
 from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, Trainer, train
@@ -268,6 +269,36 @@ def test_resume_is_exact(cache_dir, tmp_path, shuffle):
         train(tiny(cache_dir, part, resume=True, **{**cfg, "lr": 1e-2}))
     with pytest.raises(CheckpointError, match="--resume"):
         train(tiny(cache_dir, part, **cfg))
+
+
+def test_config_nests_the_network_and_reads_runs_recorded_flat():
+    cfg = TrainConfig.preset("demo", context_steps=2, loss_reduction="sum", rgb_patches=16)
+    assert (cfg.network.preset, cfg.network.state_noise, cfg.network.context_steps) == ("demo", 0.5, 2)
+    assert cfg.network.overrides()["rgb_patches_per_camera"] == 16
+    assert TrainConfig.preset("demo").network.context_steps == 3  # the preset itself is untouched
+    recorded = json.loads(json.dumps(cfg.to_dict()))
+    assert recorded["network"]["loss_reduction"] == "sum" and "loss_reduction" not in recorded
+    assert TrainConfig.from_dict(recorded) == cfg
+    flat = {k: v for k, v in recorded.items() if k != "network"}
+    flat |= {"model": "demo", "context_steps": 2, "horizon": 7, "w_action": 0.1, "w_rgb": 0.001,
+             "loss_reduction": "sum", "state_noise": 0.5, "rgb_patches": 16}
+    assert TrainConfig.from_dict(flat) == cfg
+    with pytest.raises(ConfigError, match=r"network\.bogus"):
+        TrainConfig.from_dict({**recorded, "network": {**recorded["network"], "bogus": 1}})
+    with pytest.raises(ConfigError, match="both"):
+        TrainConfig.from_dict({**recorded, "state_noise": 0.5})
+
+
+def test_a_run_recorded_flat_resumes_and_names_network_differences(cache_dir, tmp_path):
+    cfg = dict(max_steps=2, batch_size=2, val_every=100, save_every=100, state_noise=0.25)
+    checkpoint = train(tiny(cache_dir, tmp_path / "run", **cfg))
+    state = load_train_state(checkpoint)
+    network = state["config"].pop("network")
+    state["config"] |= {"model" if k == "preset" else k: v for k, v in network.items()}  # the older flat form
+    torch.save(state, checkpoint / "train_state.pt")
+    assert Trainer(tiny(cache_dir, tmp_path / "run", resume=True, **cfg)).step == 2
+    with pytest.raises(CheckpointError, match=r"network\.state_noise: recorded 0.25, now 0.5"):
+        Trainer(tiny(cache_dir, tmp_path / "run", resume=True, **{**cfg, "state_noise": 0.5}))
 
 
 def test_ddp_two_processes_match_one(cache_dir, tmp_path):

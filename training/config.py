@@ -16,6 +16,7 @@ from typing import Any, Optional
 
 from common.errors import ConfigError
 from common.window import CONTEXT_STEPS, HORIZON
+from model.config import WorldDiTConfig
 
 SHUFFLE_MODES = ("window", "episode")
 PRELOAD_MODES = ("none", "host", "device", "auto")
@@ -23,10 +24,40 @@ STATS_SOURCES = ("caches", "init")
 
 
 @dataclass
+class NetworkSettings:
+    """The network a run trains: a preset of model.config.PRESETS and the WorldDiTConfig fields a run chooses
+    (the encoder widths come from the cache, the rest from the preset). With --init the checkpoint's network is
+    kept: C, H and the RGB patches must agree with it, the loss and regularizer settings replace its own."""
+    preset: str = "tiny"                           # network preset (model.config.PRESETS)
+    context_steps: int = CONTEXT_STEPS             # C: observation steps per window (common/window.py)
+    horizon: int = HORIZON                         # H: action chunk length (common/window.py)
+    w_action: float = WorldDiTConfig.w_action      # weight of the action flow-matching loss
+    w_rgb: float = WorldDiTConfig.w_rgb            # weight of the RGB (world) flow-matching loss
+    loss_reduction: str = WorldDiTConfig.loss_reduction  # model.config.LOSS_REDUCTIONS: mean | the paper's norms
+    state_noise: float = WorldDiTConfig.state_noise  # std of noise on the standardized state inputs
+    rgb_patches: Optional[int] = None              # RGB patches per camera predicted, of the cached 64 (None: all)
+
+    def overrides(self) -> dict[str, Any]:
+        """The WorldDiTConfig fields these settings fix, on top of the preset's."""
+        chosen = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("preset", "rgb_patches")}
+        if self.rgb_patches is not None:
+            chosen["rgb_patches_per_camera"] = self.rgb_patches
+        return chosen
+
+
+# The network's settings as flat TrainConfig keys (key -> NetworkSettings field). Run records may hold this flat
+# form: from_dict moves the keys into `network`, so such runs still resume. preset() and the CLI take them as
+# flat overrides too (--context-steps, --state-noise, ...).
+FLAT_NETWORK_KEYS = {"model": "preset", "context_steps": "context_steps", "horizon": "horizon",
+                     "w_action": "w_action", "w_rgb": "w_rgb", "loss_reduction": "loss_reduction",
+                     "state_noise": "state_noise", "rgb_patches": "rgb_patches"}
+
+
+@dataclass
 class TrainConfig:
     caches: list[Path] = field(default_factory=list)
     out: Path = Path("runs/train")
-    model: str = "tiny"                   # network preset (model.config.PRESETS); widths come from the cache
+    network: NetworkSettings = field(default_factory=NetworkSettings)  # the network and its loss
     init: Optional[Path] = None           # checkpoint to fine-tune from: its weights
     stats: str = "caches"                 # normalization statistics with init: the caches' (re-fit) | the init's
     resume: bool = False                  # continue from the newest checkpoint in out/checkpoints
@@ -47,15 +78,8 @@ class TrainConfig:
     bf16: Optional[bool] = None           # autocast; None: on for CUDA, off for CPU
     ema_decay: Optional[float] = None
     compile: bool = False
-    # loss and window
-    w_action: float = 0.1
-    w_rgb: float = 0.001
-    loss_reduction: str = "mean"          # model.config.LOSS_REDUCTIONS: mean over elements | the paper's norms
-    state_noise: float = 0.0              # std of noise on the standardized state inputs (model.config)
-    context_steps: int = CONTEXT_STEPS    # C: observation steps per window (common/window.py)
-    horizon: int = HORIZON                # H: action chunk length
+    # windows (their C and H are the network's)
     pad_start: bool = False               # also the C - 1 windows per episode with the evaluator's padded contexts
-    rgb_patches: Optional[int] = None     # RGB patches per camera predicted, a sub-grid of the cached 64 (None: all)
     # data
     shuffle: str = "window"               # window: global permutation; episode: episode-local buffer
     shuffle_episodes: int = 16            # episodes per buffer in episode mode
@@ -109,43 +133,60 @@ class TrainConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "TrainConfig":
-        """A preset with overrides; overrides that are None keep the preset's value."""
+        """A preset with overrides; overrides that are None keep the preset's value. The network's settings
+        may be given flat (FLAT_NETWORK_KEYS: context_steps=2, model="demo", ...)."""
         if name not in PRESETS:
             raise ConfigError(f"unknown training preset {name!r}; choose from {sorted(PRESETS)}")
-        return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+        given = {k: v for k, v in overrides.items() if v is not None}
+        network = {FLAT_NETWORK_KEYS[k]: given.pop(k) for k in list(given) if k in FLAT_NETWORK_KEYS}
+        cfg = replace(PRESETS[name], **given)
+        return replace(cfg, network=replace(cfg.network, **network))  # a copy: the preset's own stays as it is
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self), default=str))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
-        """The config a run recorded; a field this code does not know means another version wrote it."""
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        """The config a run recorded, nested or in the flat form (FLAT_NETWORK_KEYS); a field this code
+        does not know means another version wrote it."""
+        data = dict(data)
+        flat = {FLAT_NETWORK_KEYS[k]: data.pop(k) for k in list(data) if k in FLAT_NETWORK_KEYS}
+        if flat and "network" in data:
+            raise ConfigError(f"TrainConfig with both 'network' and flat network fields {sorted(flat)}: written by "
+                              f"another version of this code")
+        network = data.pop("network", flat)
+        unknown = sorted(set(data) - {f.name for f in fields(cls)}) + sorted(
+            f"network.{k}" for k in set(network) - {f.name for f in fields(NetworkSettings)})
         if unknown:
             raise ConfigError(f"unknown TrainConfig fields {unknown}: written by another version of this code")
-        return cls(**data)
+        return cls(network=NetworkSettings(**network), **data)
 
 
 # Fields that fix the data order and optimization trajectory: a resumed run must agree on them to be exact.
 # (global_batch is not one: the recorded grad_accum, batch_size and world size already fix the batch of a step.)
-RESUME_FIELDS = ("model", "stats", "batch_size", "grad_accum", "lr", "weight_decay", "betas", "warmup_epochs",
-                 "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "w_action", "w_rgb", "loss_reduction",
-                 "state_noise", "context_steps", "horizon", "pad_start", "rgb_patches", "shuffle", "shuffle_episodes",
-                 "seed", "epochs", "max_steps")
+# Nested ones are named by their path (operator.attrgetter).
+RESUME_FIELDS = ("network.preset", "stats", "batch_size", "grad_accum", "lr", "weight_decay", "betas",
+                 "warmup_epochs", "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "network.w_action",
+                 "network.w_rgb", "network.loss_reduction", "network.state_noise", "network.context_steps",
+                 "network.horizon", "pad_start", "network.rgb_patches", "shuffle", "shuffle_episodes", "seed", "epochs",
+                 "max_steps")
 
 PRESETS = {
-    "tiny": TrainConfig(model="tiny", epochs=4, batch_size=4, lr=1e-3, warmup_steps=2, workers=0, log_every=1,
-                        val_every=20, save_every=20, val_batches=4),
+    "tiny": TrainConfig(network=NetworkSettings(preset="tiny"), epochs=4, batch_size=4, lr=1e-3, warmup_steps=2,
+                        workers=0, log_every=1, val_every=20, save_every=20, val_batches=4),
     # The CPU demo (make demo): one task's scripted demonstrations, 12000 steps of the demo network on two cores.
     # State noise: without it a policy trained on this few demonstrations can imitate from the eef state alone.
-    "demo": TrainConfig(model="demo", max_steps=12000, batch_size=32, lr=1e-3, warmup_steps=2, workers=0,
-                        state_noise=0.5, log_every=50, val_every=500, save_every=1000, val_batches=4),
+    "demo": TrainConfig(network=NetworkSettings(preset="demo", state_noise=0.5), max_steps=12000, batch_size=32,
+                        lr=1e-3, warmup_steps=2, workers=0, log_every=50, val_every=500, save_every=1000,
+                        val_batches=4),
     # The paper's 40 x 2 x 8 GPUs and 32 x 2 x 8 GPUs: on fewer GPUs the accumulation grows, the lr stays.
     # Start-padded windows: the evaluator's first contexts ([f0, f0, f0], ...) are ones training has seen.
-    "paper": TrainConfig(model="paper", epochs=30, batch_size=40, global_batch=640, lr=1e-4, warmup_epochs=1.0,
-                         pad_start=True, workers=8, log_every=20, val_every=2000, save_every=2000),
+    "paper": TrainConfig(network=NetworkSettings(preset="paper"), epochs=30, batch_size=40, global_batch=640,
+                         lr=1e-4, warmup_epochs=1.0, pad_start=True, workers=8, log_every=20, val_every=2000,
+                         save_every=2000),
     # Fine-tuning length and warmup are not given by the paper: 20 epochs with a 1-epoch warmup is our choice.
-    "paper-finetune": TrainConfig(model="paper", epochs=20, batch_size=32, global_batch=512, lr=1e-4,
-                                  warmup_epochs=1.0, pad_start=True, bf16=True, w_action=0.1, w_rgb=0.001,
-                                  workers=8, log_every=20, val_every=1000, save_every=1000),
+    "paper-finetune": TrainConfig(network=NetworkSettings(preset="paper", w_action=0.1, w_rgb=0.001),
+                                  epochs=20, batch_size=32, global_batch=512, lr=1e-4, warmup_epochs=1.0,
+                                  pad_start=True, bf16=True, workers=8, log_every=20, val_every=1000,
+                                  save_every=1000),
 }

@@ -11,6 +11,7 @@ import json
 import math
 import time
 from dataclasses import replace
+from operator import attrgetter
 from pathlib import Path
 from typing import Optional
 
@@ -54,7 +55,8 @@ class Trainer:
         self.caches = open_caches(cfg.caches)
         self.encoders = self.caches[0].encoders
         self.instructions = task_instructions(self.caches)
-        self.index = WindowIndex(self.caches, Geometry(cfg.context_steps, cfg.horizon, cfg.pad_start))
+        self.index = WindowIndex(self.caches, Geometry(cfg.network.context_steps, cfg.network.horizon,
+                                                        cfg.pad_start))
         self.order = DataOrder(self.index, cfg.shuffle, cfg.batch_size, cfg.grad_accum, cfg.seed,
                                self.dist.rank, self.dist.world, cfg.shuffle_episodes)
         self.preload = preloaded(cfg.preload, self.order, self.device, cfg.workers,
@@ -93,25 +95,24 @@ class Trainer:
         The normalization statistics are the caches' (cfg.stats "caches": standardized to the data trained on,
         so the flow's targets match its N(0, I) prior) or, with "init", those `source` was trained with (the
         network's step-0 inputs and outputs unchanged); docs/REPRODUCING.md."""
-        cfg, stats = self.cfg, pooled_stats(self.caches)
-        loss = dict(context_steps=cfg.context_steps, horizon=cfg.horizon, w_action=cfg.w_action, w_rgb=cfg.w_rgb,
-                    loss_reduction=cfg.loss_reduction, state_noise=cfg.state_noise)
+        settings, stats = self.cfg.network, pooled_stats(self.caches)
         if source is None:
-            if cfg.model not in PRESETS:
-                raise ValueError(f"unknown network preset {cfg.model!r}; choose from {sorted(PRESETS)}")
-            rgb = {"rgb_patches_per_camera": cfg.rgb_patches} if cfg.rgb_patches is not None else {}
-            net = PRESETS[cfg.model](token_dim=self.caches[0].token_dim, text_dim=self.caches[0].text_dim,
-                                     num_patches=self.encoders["image"]["num_tokens"] - 1, **loss, **rgb)
+            if settings.preset not in PRESETS:
+                raise ValueError(f"unknown network preset {settings.preset!r}; choose from {sorted(PRESETS)}")
+            net = PRESETS[settings.preset](token_dim=self.caches[0].token_dim, text_dim=self.caches[0].text_dim,
+                                           num_patches=self.encoders["image"]["num_tokens"] - 1,
+                                           **settings.overrides())
             return WorldDiTPolicy(net, stats)
         loaded, meta = load_checked(source, self.encoders)
         net: WorldDiTConfig = loaded.config
-        if (net.context_steps, net.horizon) != (cfg.context_steps, cfg.horizon):
+        if (net.context_steps, net.horizon) != (settings.context_steps, settings.horizon):
             raise CheckpointError(f"{source} has C={net.context_steps}, H={net.horizon}; this run asks for "
-                                  f"C={cfg.context_steps}, H={cfg.horizon}")
-        if cfg.rgb_patches not in (None, net.rgb_patches_per_camera):
+                                  f"C={settings.context_steps}, H={settings.horizon}")
+        if settings.rgb_patches not in (None, net.rgb_patches_per_camera):
             raise CheckpointError(f"{source} predicts {net.rgb_patches_per_camera} RGB patches per camera; this "
-                                  f"run asks for {cfg.rgb_patches}")
-        policy = WorldDiTPolicy(replace(net, **loss), loaded.stats if cfg.stats == "init" else stats)
+                                  f"run asks for {settings.rgb_patches}")
+        policy = WorldDiTPolicy(replace(net, **settings.overrides()),
+                                loaded.stats if self.cfg.stats == "init" else stats)
         policy.net.load_state_dict(loaded.net.state_dict())
         return policy
 
@@ -128,8 +129,8 @@ class Trainer:
     def _restore(self, checkpoint: Path) -> None:
         state = load_train_state(checkpoint)
         saved = TrainConfig.from_dict(state["config"])
-        changed = [f"{f}: recorded {getattr(saved, f)!r}, now {getattr(self.cfg, f)!r}" for f in RESUME_FIELDS
-                   if getattr(saved, f) != getattr(self.cfg, f)]
+        changed = [f"{f}: recorded {attrgetter(f)(saved)!r}, now {attrgetter(f)(self.cfg)!r}" for f in RESUME_FIELDS
+                   if attrgetter(f)(saved) != attrgetter(f)(self.cfg)]
         if state["world"] != self.dist.world:
             changed.append(f"world size: recorded {state['world']}, now {self.dist.world}")
         if changed:
@@ -155,7 +156,7 @@ class Trainer:
                   f"weights from {self.source}, statistics of the {cfg.stats}" if self.source else
                   f"fresh (seed {cfg.seed})")
         return "\n".join([
-            f"[train] network  {cfg.model}: {params / 1e6:.3f}M trainable parameters (hidden {net.hidden}, "
+            f"[train] network  {cfg.network.preset}: {params / 1e6:.3f}M trainable parameters (hidden {net.hidden}, "
             f"depth {net.depth}, C={net.context_steps}, H={net.horizon}, {net.rgb_tokens} RGB tokens), {source}",
             f"[train] data     {', '.join(str(c.root) for c in self.caches)}: {train} train windows"
             f"{' (start-padded)' if cfg.pad_start else ''} over {len(self.order.episodes)} episodes, {val} val "
