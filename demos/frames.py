@@ -28,13 +28,15 @@ from simulator.protocol import CAMERA_SIZE
 
 @dataclass
 class DemoFramesConfig:
-    suite: str
-    out: Path
-    tasks: list[int] = field(default_factory=lambda: [0])
+    """`worlddit demo-frames`: the clean expert's camera frames, for pretraining the demo's image encoder."""
+
+    suite: str  # LIBERO suite
+    out: Path  # one `<TASK_NAME>_frames.hdf5` per task
+    tasks: list[int] = field(default_factory=lambda: [0])  # task indices within the suite
     episodes: int = 40  # per task: init states first_init .. first_init + episodes - 1
     first_init: int = 0
     stride: int = 4  # render every n-th state of each run
-    workers: int = 1
+    workers: int = 1  # processes that split the init states
     steps_after_success: int = 10  # as the recorder: the release is in the frames too
 
 

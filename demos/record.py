@@ -29,12 +29,14 @@ GRASP_OFFSETS_Y = (0.045, 0.04, 0.05, 0.035, 0.055)
 
 @dataclass
 class DemoDataConfig:
-    suite: str
-    out: Path
-    tasks: list[int] = field(default_factory=lambda: [0])
+    """`worlddit demo-data`: which tasks and init states the scripted expert demonstrates, with what noise."""
+
+    suite: str  # LIBERO suite
+    out: Path  # one `<TASK_NAME>_demo.hdf5` per task, in LIBERO's raw layout
+    tasks: list[int] = field(default_factory=lambda: [0])  # task indices within the suite
     episodes: int = 50  # per task: init states first_init .. first_init + episodes - 1 are tried
     first_init: int = 0
-    workers: int = 1
+    workers: int = 1  # processes that split the init states
     noise: float = 0.0  # std of Gaussian noise added to the executed position action; labels stay clean
     seed: int = 0  # noise seed
     # Steps recorded after the environment reports success (the expert keeps releasing): without them the

@@ -33,19 +33,21 @@ _RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k")
 
 @dataclass
 class EvalConfig:
-    checkpoint: Path
-    suite: str
-    out: Path
-    tasks: Optional[list[int]] = None  # default: every task of the suite
-    episodes_per_task: int = INIT_STATES_PER_TASK
-    first_init: int = 0
-    num_envs: int = 1
-    max_steps: Optional[int] = None  # default: the suite's protocol limit
-    device: str = "auto"
-    video: bool = False
-    mcap: bool = False
-    resume: bool = False
-    ensemble_k: float = ENSEMBLE_K
+    """`worlddit eval`: which checkpoint, which episodes, what to record."""
+
+    checkpoint: Path  # a policy checkpoint folder (the CLI also takes a run folder)
+    suite: str  # LIBERO suite (simulator.protocol.SUITES)
+    out: Path  # results.jsonl, summary.json, videos/, mcap/
+    tasks: Optional[list[int]] = None  # task indices of the suite; default: every task
+    episodes_per_task: int = INIT_STATES_PER_TASK  # one per init state, from first_init on
+    first_init: int = 0  # the first init state evaluated
+    num_envs: int = 1  # simulator worker processes, one batched policy call across them
+    max_steps: Optional[int] = None  # policy steps per episode; default: the suite's protocol limit
+    device: str = "auto"  # common.devices: auto | cpu | cuda | cuda:N
+    video: bool = False  # an mp4 per episode
+    mcap: bool = False  # an MCAP log per episode
+    resume: bool = False  # continue the run in out, skipping finished episodes
+    ensemble_k: float = ENSEMBLE_K  # temporal ensembling weights exp(-k i)
     image_weights: Optional[Path] = None  # where the checkpoint's image-encoder weights file is now, if moved
     text_encoder: Optional[str] = None  # where its text encoder (save_pretrained dir or hub id) is now, if moved
     reply_timeout_s: float = field(default=600.0, repr=False)  # a worker silent this long is replaced

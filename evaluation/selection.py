@@ -36,16 +36,16 @@ _RESUME_KEYS = ("candidates", "suite", "tasks", "selection_init_states", "held_o
 @dataclass
 class SelectionConfig:
     checkpoints: list[Path]                   # checkpoint folders, or run folders (all their checkpoints)
-    suite: str
-    out: Path
+    suite: str                                # LIBERO suite
+    out: Path                                 # selection/, held_out/, selection.json
     selection_init_states: int = SELECTION_INIT_STATES  # the first init states of each task, for selection
     held_out_init_states: Optional[int] = None  # the next ones, for the chosen checkpoint; None: all the rest
     tasks: Optional[list[int]] = None         # default: every task of the suite
-    num_envs: int = 1
+    num_envs: int = 1                         # simulator worker processes
     max_steps: Optional[int] = None           # default: the suite's protocol limit
-    device: str = "auto"
-    resume: bool = False
-    ensemble_k: float = ENSEMBLE_K
+    device: str = "auto"                      # common.devices: auto | cpu | cuda | cuda:N
+    resume: bool = False                      # continue the selection in out
+    ensemble_k: float = ENSEMBLE_K            # temporal ensembling weights exp(-k i)
 
 
 def candidates(paths: list[Path]) -> list[Path]:

@@ -29,22 +29,24 @@ from pipeline.windows import window_constants, window_starts
 
 @dataclass
 class CacheConfig:
-    raw_dir: Path
-    suite: str
-    out: Path
-    image_encoder: str = enc.IMAGE_ENCODER_DEFAULT
-    image_weights: Path | None = None
-    text_encoder: str = enc.TEXT_ENCODER_DEFAULT
-    random_weights: bool = False
-    device: str = "auto"
-    dtype: str = "auto"
-    batch_size: int = 64
-    episodes_per_shard: int = 50
-    max_episodes: int | None = None
-    val_fraction: float = 0.02
-    workers: int = 1
-    overwrite: bool = False
-    drop_noops: bool = False
+    """`worlddit cache`: what to read, which frozen encoders, how to lay out and split the cache."""
+
+    raw_dir: Path                              # the source: LIBERO HDF5 task files or a LeRobot dataset
+    suite: str                                 # LIBERO suite of the data (a LeRobot set keeps its tasks), or custom
+    out: Path                                  # the cache directory to create or complete
+    image_encoder: str = enc.IMAGE_ENCODER_DEFAULT  # timm ViT name (patch 16 at 224)
+    image_weights: Path | None = None          # local safetensors file instead of the hub's weights
+    text_encoder: str = enc.TEXT_ENCODER_DEFAULT  # CLIP text tower: hub id or save_pretrained directory
+    random_weights: bool = False               # seeded random encoders (tests, smoke runs), recorded as such
+    device: str = "auto"                       # common.devices: auto | cpu | cuda | cuda:N
+    dtype: str = "auto"                        # encoder compute dtype; auto: bfloat16 on CUDA, float32 on a CPU
+    batch_size: int = 64                       # frames per encoder forward, batched across episodes
+    episodes_per_shard: int = 50               # consecutive episodes per shard (the unit of writing and resume)
+    max_episodes: int | None = None            # only the first N episodes (smoke runs)
+    val_fraction: float = 0.02                 # share of episodes held out, chosen per episode by a hash
+    workers: int = 1                           # processes writing different shards
+    overwrite: bool = False                    # replace a cache of another configuration (its own files only)
+    drop_noops: bool = False                   # drop no-op actions (plan.noop_keep_mask)
     source: str = "auto"  # pipeline.sources.SOURCE_KINDS: what raw_dir holds; auto detects it from the contents
     camera_keys: tuple[str, str] | None = None  # a LeRobot dataset's (primary, wrist) features; None: detected
     token_dtype: str = v2.TOKEN_DTYPE_DEFAULT  # image tokens stored as float16, or int8 with scales (v2.py)

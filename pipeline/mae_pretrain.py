@@ -31,18 +31,18 @@ class MAEConfig:
     sources: list[Path]           # directories of raw task files (*_demo.hdf5) and/or frames files (*_frames.hdf5)
     out: Path                     # the encoder's safetensors file
     encoder: str = TINY_VIT       # any timm ViT with patch 16 at 224
-    steps: int = 3000
-    batch_size: int = 64
-    lr: float = 1e-3
+    steps: int = 3000             # optimizer steps
+    batch_size: int = 64          # images per step
+    lr: float = 1e-3              # peak AdamW learning rate (linear warmup, cosine decay)
     weight_decay: float = 0.05
     warmup_steps: int = 100
-    mask_ratio: float = 0.75
-    decoder_dim: int = 64
+    mask_ratio: float = 0.75      # share of patches hidden from the encoder (MAE)
+    decoder_dim: int = 64         # the light decoder, dropped after pretraining
     decoder_depth: int = 2
     decoder_heads: int = 2
     frame_stride: int = 2         # every n-th frame of every demo, both cameras (frames files: all their frames)
-    seed: int = 0
-    device: str = "auto"
+    seed: int = 0                 # initialization, masks and batch order
+    device: str = "auto"          # common.devices: auto | cpu | cuda | cuda:N
 
 
 class MaskedAutoencoder(nn.Module):
