@@ -130,6 +130,43 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], source: Sou
     os.rename(tmp, final)
 
 
+class _BlockWriter:
+    """Encoded frames buffered until a whole Zarr shard file (FRAMES_PER_FILE frames) can be written, each such
+    write in a background thread while the next frames are encoded: only whole files are ever written."""
+
+    def __init__(self, arrays: dict, names: list[str], pool: ThreadPoolExecutor):
+        self.arrays, self.pool = arrays, pool
+        self.buffers: dict[str, list[np.ndarray]] = {name: [] for name in names}
+        self.written = self.buffered = 0
+        self.pending = None  # the write in flight
+
+    def add(self, parts: dict[str, np.ndarray]) -> None:
+        for name, x in parts.items():
+            self.buffers[name].append(x)
+        self.buffered += len(next(iter(parts.values())))
+        while self.buffered >= v1.FRAMES_PER_FILE:
+            self._flush(v1.FRAMES_PER_FILE)
+
+    def finish(self) -> None:
+        if self.buffered:
+            self._flush(self.buffered)
+        if self.pending is not None:
+            self.pending.result()
+
+    def _flush(self, count: int) -> None:
+        chunk = {name: np.concatenate(parts) for name, parts in self.buffers.items()}
+        for name in self.buffers:
+            self.buffers[name] = [chunk[name][count:]]
+        if self.pending is not None:
+            self.pending.result()
+        self.pending = self.pool.submit(self._write, self.written, count, chunk)
+        self.written, self.buffered = self.written + count, self.buffered - count
+
+    def _write(self, start: int, count: int, chunk: dict[str, np.ndarray]) -> None:
+        for name, x in chunk.items():
+            self.arrays[name][start:start + count] = x[:count]
+
+
 def _write(tmp: Path, episodes: list[EpisodePlan], source: Source, encoder: ImageEncoder,
            batch_size: int, dims: dict, token_dtype: str, on_frames: Callable[[int], None], prep_threads: int) -> None:
     """The shard's arrays under `tmp`, marked complete last."""
@@ -140,41 +177,16 @@ def _write(tmp: Path, episodes: list[EpisodePlan], source: Source, encoder: Imag
     specs = v2.frame_arrays(token_dtype)
     arrays = {s.name: group.create_array(s.name, **v2.array_layout(s, num_frames, dims)) for s in specs}
 
-    block = v1.FRAMES_PER_FILE
-    buffers = {s.name: [] for s in specs if s.name not in LOW_DIM}
     low_dim = {name: [] for name in LOW_DIM}
-    written, buffered = 0, 0
-    def write_block(start: int, count: int, chunk: dict[str, np.ndarray]) -> None:
-        for name, x in chunk.items():
-            arrays[name][start:start + count] = x[:count]
-
     with ThreadPoolExecutor(1) as write_pool:
-        last_write = None
-
-        def flush(upto: int):
-            nonlocal written, buffered, last_write
-            chunk = {n: np.concatenate(b) for n, b in buffers.items()}
-            for n in buffers:
-                buffers[n] = [chunk[n][upto:]]
-            if last_write is not None:
-                last_write.result()
-            last_write = write_pool.submit(write_block, written, upto, chunk)
-            written, buffered = written + upto, buffered - upto
-
+        blocks = _BlockWriter(arrays, [s.name for s in specs if s.name not in LOW_DIM], write_pool)
         batches = _segments(episodes, source, batch_size, low_dim)
         for images, target_p, target_w in ordered_map(_prepare, batches, prep_threads, ahead=prep_threads + 1,
                                                       name="preprocess"):
-            stored = _stored_tokens(encoder.encode(images), token_dtype)
-            b = len(target_p)
-            for name, x in (*stored.items(), ("rgb_target/primary", target_p), ("rgb_target/wrist", target_w)):
-                buffers[name].append(x)
-            buffered += b
-            on_frames(b)
-            while buffered >= block:  # only whole Zarr shard files are written
-                flush(block)
-        if buffered:
-            flush(buffered)
-        last_write.result()
+            blocks.add({**_stored_tokens(encoder.encode(images), token_dtype), "rgb_target/primary": target_p,
+                        "rgb_target/wrist": target_w})
+            on_frames(len(target_p))
+        blocks.finish()
     for name, parts in low_dim.items():
         arrays[name][:] = np.concatenate(parts).astype(np.float32)
     group.attrs.update({"num_frames": num_frames, "episodes": [ep.episode_index for ep in episodes]})
