@@ -86,6 +86,8 @@ def test_dry_run_prints_the_plan_and_writes_nothing(cache_dir, tmp_path):
     assert f"{windows} train windows" in result.output
     assert "global batch 4 = 2 micro x 2 accumulation x 1 world" in result.output
     assert f"{windows // 4} steps/epoch" in result.output
+    result = CliRunner().invoke(cli.app, [*args, "--preload", "host"])  # the plan names it; nothing is read
+    assert result.exit_code == 0 and "preload host" in result.output and "read into" not in result.output
 
 
 # ---- normalization statistics when fine-tuning --------------------------------------------------------------

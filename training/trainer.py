@@ -7,6 +7,7 @@ initial weights; a checkpoint therefore resumes exactly."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import time
@@ -59,8 +60,6 @@ class Trainer:
                                                         cfg.pad_start))
         self.order = DataOrder(self.index, cfg.shuffle, cfg.batch_size, cfg.grad_accum, cfg.seed,
                                self.dist.rank, self.dist.world, cfg.shuffle_episodes)
-        self.preload = preloaded(cfg.preload, self.order, self.device, cfg.workers,
-                                 log=print if self.dist.main else lambda line: None)
         self.steps_per_epoch = self.order.steps_per_epoch
         self.total_steps = cfg.max_steps or math.ceil(cfg.epochs * self.steps_per_epoch)
         warmup = cfg.warmup_steps if cfg.warmup_steps is not None else round(cfg.warmup_epochs * self.steps_per_epoch)
@@ -115,6 +114,13 @@ class Trainer:
                                 loaded.stats if self.cfg.stats == "init" else stats)
         policy.net.load_state_dict(loaded.net.state_dict())
         return policy
+
+    @functools.cached_property
+    def preload(self):
+        """The --preload store, read on first use (the first training step), not when the trainer is built: a
+        dry run, or a trainer only validated, never reads the train split into memory."""
+        return preloaded(self.cfg.preload, self.order, self.device, self.cfg.workers,
+                         log=print if self.dist.main else lambda line: None)
 
     def _rgb_keep(self) -> Optional[torch.Tensor]:
         """Positions in a batch's rgb_target (both cameras' cached patches) of those the network predicts;
@@ -315,14 +321,14 @@ class Trainer:
         bar = progress(total=self.total_steps, initial=self.step, desc="train", unit="step", disable=not main,
                        dynamic_ncols=True)
         pin = self.device.type == "cuda"
+        preload = self.preload  # read before the clock starts: it is no step's time
         batches, since, t0, last = None, [], time.perf_counter(), None
         stopped = False
         with DeferredInterrupt() as interrupt:
             while self.step < self.total_steps and not stopped:
                 epoch, position = divmod(self.step, self.steps_per_epoch)
                 if batches is None or position == 0:
-                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin,
-                                            self.preload)
+                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin, preload)
                 since.append(self.train_step(batches))
                 bar.update(1)
                 done = self.step == self.total_steps
