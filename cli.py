@@ -4,6 +4,7 @@ package's config dataclass and calls that package; no logic lives here."""
 from __future__ import annotations
 
 import difflib
+import importlib
 import os
 import shlex
 import sys
@@ -101,14 +102,22 @@ def _checkpoint(path: Optional[Path]) -> Optional[Path]:
         raise typer.BadParameter(str(e)) from None
 
 
+def _defined(module: str, name: str):
+    """`module.name`, imported when an option is checked rather than when the CLI starts (torch and the
+    simulator are slow to import, and `--help` needs neither)."""
+    return lambda: getattr(importlib.import_module(module), name)
+
+
 def _choice(values):
-    """Option callback accepting one of `values` (a dict: its keys; a callable returning them, imported only
-    when the option is checked), suggesting the closest on a typo."""
+    """Option callback accepting one of `values` (a dict: its keys; a callable returning them, see
+    `_defined`), suggesting the closest on a typo."""
 
     def check(value: Optional[str]) -> Optional[str]:
+        if value is None:
+            return None
         found = values() if callable(values) else values
         names = sorted(found) if isinstance(found, dict) else list(found)
-        if value is None or value in names:
+        if value in names:
             return value
         close = difflib.get_close_matches(value, names, n=1)
         hint = f"did you mean {close[0]!r}? " if close else ""
@@ -123,20 +132,11 @@ def _fraction(value: Optional[float]) -> Optional[float]:
         raise typer.BadParameter(f"{value} is outside [0, 1)")
     return value
 
+
+
 CUSTOM_SUITE = "custom"
-COMPUTE_DTYPES = ("auto", "float32", "bfloat16", "float16")
-
-
-def _network_presets() -> dict:
-    from model.config import PRESETS
-
-    return PRESETS
-
-
-def _train_presets() -> dict:
-    from training.config import PRESETS
-
-    return PRESETS
+_network_presets = _defined("model.config", "PRESETS")
+_train_presets = _defined("training.config", "PRESETS")
 
 
 # ---- stage one -----------------------------------------------------------------------------------------
@@ -154,7 +154,7 @@ def cache(
                                                "openai/clip-vit-base-patch32."),
     random_weights: bool = typer.Option(False, help="Random encoder weights (tests, smoke runs); recorded."),
     device: Optional[str] = typer.Option(None, callback=_device, help=DEVICE_NAMES),
-    dtype: Optional[str] = typer.Option(None, callback=_choice(COMPUTE_DTYPES),
+    dtype: Optional[str] = typer.Option(None, callback=_choice(_defined("pipeline.encoders", "COMPUTE_DTYPES")),
                                         help="Encoder compute dtype; auto (default): bfloat16 on CUDA, float32 on "
                                              "a CPU."),
     batch_size: Optional[int] = typer.Option(None, help="Frames per encoder forward, batched across episodes "
@@ -171,12 +171,12 @@ def cache(
                                 "damaged shards (what `worlddit inspect` reports)."),
     drop_noops: bool = typer.Option(False, help="Drop no-op actions (|a[:6]| < 1e-4, gripper unchanged)."),
     token_dtype: Optional[str] = typer.Option(
-        None, callback=_choice(lambda: __import__("cache_schemas.v2").v2.TOKEN_DTYPES),
+        None, callback=_choice(_defined("cache_schemas.v2", "TOKEN_DTYPES")),
         help="Image tokens stored as float16 (default) or int8 (per-channel and per-token scales, about half "
              "the bytes)."),
     force: bool = typer.Option(False, help="Build even when the disk's free space is below the projected size."),
     source: Optional[str] = typer.Option(
-        None, callback=_choice(lambda: __import__("pipeline.sources").sources.SOURCE_KINDS),
+        None, callback=_choice(_defined("pipeline.sources", "SOURCE_KINDS")),
         help="What RAW_DIR holds: auto (detected from its contents), libero-hdf5 or lerobot."),
     camera_keys: Optional[str] = typer.Option(None, help="A LeRobot dataset's PRIMARY,WRIST camera features "
                                               "(default: detected, e.g. observation.images.image,...wrist_image)."),
@@ -284,7 +284,7 @@ def train(
     init: Optional[Path] = typer.Option(None, callback=_checkpoint,
                                         help="Checkpoint (or run folder) to fine-tune from (its weights)."),
     stats: Optional[str] = typer.Option(
-        None, callback=_choice(lambda: __import__("training.config").config.STATS_SOURCES),
+        None, callback=_choice(_defined("training.config", "STATS_SOURCES")),
         help="Normalization statistics with --init: caches (those of the caches trained on; default) | init (the "
              "--init checkpoint's)."),
     resume: bool = typer.Option(False, help="Continue the run in --out from its newest checkpoint."),
@@ -304,7 +304,7 @@ def train(
                                           help="window (global permutation) | episode (episode buffer)."),
     workers: Optional[int] = typer.Option(None, help="Loader threads per rank (reading and cutting batches)."),
     preload: Optional[str] = typer.Option(
-        None, callback=_choice(lambda: __import__("training.config").config.PRELOAD_MODES),
+        None, callback=_choice(_defined("training.config", "PRELOAD_MODES")),
         help="Hold the train split in host or GPU memory, gathering windows by index (no file I/O per step; "
              "every rank a full copy); auto picks the GPU, else the host, where it fits. Default: none."),
     val_every: Optional[int] = typer.Option(None, help="Validation loss every N steps."),
@@ -324,7 +324,7 @@ def train(
         None, "--pad-start/--no-pad-start", help="Also train on the C - 1 windows per episode whose context "
         "repeats the first frame, as the evaluator's first steps do (default: the preset's; paper presets on)."),
     loss_reduction: Optional[str] = typer.Option(
-        None, callback=_choice(lambda: __import__("model.config").config.LOSS_REDUCTIONS),
+        None, callback=_choice(_defined("model.config", "LOSS_REDUCTIONS")),
         help="mean (over elements; default) | sum (per sample: the paper's squared norms, which weighs RGB "
                    "about 2000x more against actions)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Build everything, open the caches, print the plan "
@@ -365,9 +365,7 @@ def probe_inputs(
         typer.echo(f"{group:16s} {value:6.3f}")
 
 
-# ---- stage three: `eval` -------------------------------------------------------------------------------------
-
-
+# ---- stage three: `eval`, `select` ---------------------------------------------------------------------------
 @app.command("eval")
 def eval_(
     checkpoint: Path = typer.Argument(..., callback=_checkpoint,
@@ -423,10 +421,10 @@ def select_(
     states, then the chosen one on the rest; reports the held-out rate and the paper's aggregate."""
     from evaluation.selection import SelectionConfig, select
 
-    options = dict(selection_init_states=selection_init_states, held_out_init_states=held_out_init_states,
-                   num_envs=num_envs, max_steps=max_steps, device=device, ensemble_k=ensemble_k)
     select(SelectionConfig(checkpoints=checkpoints, suite=suite, out=out, tasks=_ints(tasks), resume=resume,
-                           **{k: v for k, v in options.items() if v is not None}))
+                           **_given(selection_init_states=selection_init_states, num_envs=num_envs,
+                                    held_out_init_states=held_out_init_states, max_steps=max_steps,
+                                    device=device, ensemble_k=ensemble_k)))
 
 
 # ---- the embedded demo: `demo-data`, `demo-frames` -------------------------------------------------------

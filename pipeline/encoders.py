@@ -32,15 +32,17 @@ class EncoderMismatchError(UserError, RuntimeError):
     """Loaded weights differ from the ones a cache or checkpoint was made with."""
 
 
+COMPUTE_DTYPES = ("auto", "float32", "bfloat16", "float16")  # the encoders' compute dtypes, by torch name
+
+
 def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
     """'auto' = bfloat16 on CUDA, float32 on a CPU: decided by the device type alone, so the same command
     builds the same cache on every machine of that type (a CPU's bf16 support varies from machine to machine)."""
     if dtype == "auto":
         return torch.bfloat16 if device.type == "cuda" else torch.float32
-    try:
-        return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
-    except KeyError:
-        raise ConfigError(f"unknown dtype {dtype!r} (auto, float32, bfloat16, float16)") from None
+    if dtype not in COMPUTE_DTYPES:
+        raise ConfigError(f"unknown dtype {dtype!r} ({', '.join(COMPUTE_DTYPES)})")
+    return getattr(torch, dtype)
 
 
 def weights_checksum(module: nn.Module) -> str:
