@@ -52,7 +52,7 @@ class _Commands(TyperGroup):
                 argv.append("--resume")
             dist = Dist.from_env()
             launcher = ["worlddit"] if dist.world == 1 else [
-                "torchrun", "--nproc-per-node", os.environ.get("LOCAL_WORLD_SIZE", str(dist.world)), "-m", "cli"]
+                "torchrun", "--nproc-per-node", str(dist.local_world), "-m", "cli"]
             if dist.main:
                 typer.echo(f"\nworlddit: interrupted; to continue, run: {shlex.join([*launcher, *argv])}", err=True)
             raise typer.Exit(EXIT_INTERRUPTED)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import os
 import re
 
+from common.distributed import Dist
 from common.errors import ConfigError
 
 DEVICE_NAMES = "auto | cpu | cuda | cuda:N"
@@ -29,5 +29,5 @@ def resolve_device(name: str):
         raise ConfigError(f"--device {name} asked for, but CUDA is not available on this machine (use --device cpu)")
     device = torch.device(name)
     if device.type == "cuda" and device.index is None:
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        device = torch.device("cuda", Dist.from_env().local_rank)
     return device

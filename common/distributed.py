@@ -10,12 +10,14 @@ from dataclasses import dataclass
 class Dist:
     rank: int = 0
     world: int = 1
-    local_rank: int = 0
+    local_rank: int = 0  # this process's GPU on its host
+    local_world: int = 1  # the processes on this host
 
     @classmethod
     def from_env(cls) -> "Dist":
-        return cls(int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)),
-                   int(os.environ.get("LOCAL_RANK", 0)))
+        world = int(os.environ.get("WORLD_SIZE", 1))
+        return cls(int(os.environ.get("RANK", 0)), world, int(os.environ.get("LOCAL_RANK", 0)),
+                   int(os.environ.get("LOCAL_WORLD_SIZE", world)))
 
     @property
     def main(self) -> bool:

@@ -27,6 +27,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from common.distributed import Dist
 from common.threads import ordered_map
 from model.batch import RGB_TARGET, TEXT_EMBEDS
 from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex, read_episode
@@ -149,7 +150,7 @@ def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, l
     LOCAL_WORLD_SIZE) fits AUTO_HOST_SHARE of its available memory, else none), or None for none. Says what
     it chose and its size."""
     need = Preloaded.nbytes(order)
-    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", 1))
+    local_world = Dist.from_env().local_world
     if mode == "auto":
         host_free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         if device.type == "cuda" and need < AUTO_DEVICE_SHARE * torch.cuda.mem_get_info(device)[0]:
