@@ -23,6 +23,7 @@ from torch import nn
 from cache_schemas import SCHEMA_VERSION, v1
 from common.devices import resolve_device
 from common.distributed import Dist
+from common.errors import ConfigError
 from common.interrupt import DeferredInterrupt
 from common.progress import progress
 from model.batch import RGB_TARGET
@@ -97,7 +98,7 @@ class Trainer:
         settings, stats = self.cfg.network, pooled_stats(self.caches)
         if source is None:
             if settings.preset not in PRESETS:
-                raise ValueError(f"unknown network preset {settings.preset!r}; choose from {sorted(PRESETS)}")
+                raise ConfigError(f"unknown network preset {settings.preset!r}; choose from {sorted(PRESETS)}")
             net = PRESETS[settings.preset](token_dim=self.caches[0].token_dim, text_dim=self.caches[0].text_dim,
                                            num_patches=self.encoders["image"]["num_tokens"] - 1,
                                            **settings.overrides())
@@ -114,6 +115,11 @@ class Trainer:
                                 loaded.stats if self.cfg.stats == "init" else stats)
         policy.net.load_state_dict(loaded.net.state_dict())
         return policy
+
+    @property
+    def global_batch(self) -> int:
+        """Windows per optimizer step over all ranks."""
+        return self.cfg.batch_size * self.cfg.grad_accum * self.dist.world
 
     @functools.cached_property
     def preload(self):
@@ -167,7 +173,7 @@ class Trainer:
             f"[train] data     {', '.join(str(c.root) for c in self.caches)}: {train} train windows"
             f"{' (start-padded)' if cfg.pad_start else ''} over {len(self.order.episodes)} episodes, {val} val "
             f"windows; shuffle {cfg.shuffle}, {cfg.workers} loader threads, preload {cfg.preload}",
-            f"[train] batch    global batch {cfg.batch_size * cfg.grad_accum * self.dist.world} = {cfg.batch_size} "
+            f"[train] batch    global batch {self.global_batch} = {cfg.batch_size} "
             f"micro x {cfg.grad_accum} accumulation x {self.dist.world} world",
             f"[train] schedule {self.total_steps} steps ({self.steps_per_epoch} steps/epoch), lr {cfg.lr:g} with "
             f"{self.warmup_steps} warmup steps, cosine to {cfg.lr * cfg.min_lr_ratio:g}; weight decay "
@@ -271,9 +277,12 @@ class Trainer:
 
     # ---- the loop ---------------------------------------------------------------------------------------
     def _stop_requested(self, interrupt: DeferredInterrupt) -> bool:
-        """Whether any rank was interrupted: all ranks stop after the same step, or DDP would wait forever."""
+        """Whether any rank was interrupted. One process stops after this step. Ranks must stop after the same
+        step, or DDP would wait forever; they agree at log steps only, so a step costs no extra GPU sync."""
         if self.dist.world == 1:
             return interrupt.requested
+        if self.step % self.cfg.log_every and self.step < self.total_steps:
+            return False
         flag = torch.tensor([float(interrupt.requested)], device=self.device)
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)
         return bool(flag.item())
@@ -307,10 +316,9 @@ class Trainer:
         if self.dist.world > 1:
             dist.all_reduce(mean)
             mean /= self.dist.world
-        global_batch = self.cfg.batch_size * self.cfg.grad_accum * self.dist.world
         row = {"step": self.step, "epoch": epoch, **dict(zip(LOSSES, mean[:3].tolist())),
                "grad_norm": mean[3].item(), "lr": self.scheduler.get_last_lr()[0],
-               "samples_per_s": len(since) * global_batch / elapsed, **self.grad_shares}
+               "samples_per_s": len(since) * self.global_batch / elapsed, **self.grad_shares}
         if self.dist.main and validate:
             row |= self.validate() or {}
         return row
