@@ -100,22 +100,18 @@ def _source_line(cfg: CacheConfig, source: dict) -> str:
             (f"; skipped {skipped} episodes whose instruction is no {cfg.suite} task" if skipped else ""))
 
 
-def _dist() -> tuple[int, int]:
-    d = Dist.from_env()
-    return d.rank, d.world
-
-
 def _barrier() -> None:
     import torch.distributed as dist
 
-    if _dist()[1] > 1:
+    if Dist.from_env().world > 1:
         if not dist.is_initialized():
             dist.init_process_group("gloo")
         dist.barrier()
 
 
 def build_cache(cfg: CacheConfig) -> Path:
-    rank, world = _dist()
+    dist = Dist.from_env()
+    rank, world = dist.rank, dist.world
     out = Path(cfg.out)
     source = source_of(cfg)
     tasks = source.tasks
@@ -209,7 +205,9 @@ def _check_disk(out: Path, record: dict, episodes: list[EpisodePlan], force: boo
     holding `out` has less free space than that plus a margin (unless `force`)."""
     token_dtype = record["options"]["token_dtype"]
     per_frame = v2.bytes_per_frame(token_dtype, v2.dims(v1.dims_from_manifest(record)))
-    todo = sum(ep.length for ep in episodes if not shard_is_complete(out / v1.SHARDS / v1.shard_name(ep.shard)))
+    continuing = _recorded(out) == record  # else --overwrite will remove the shards there, complete or not
+    todo = sum(ep.length for ep in episodes
+               if not (continuing and shard_is_complete(out / v1.SHARDS / v1.shard_name(ep.shard))))
     need = todo * per_frame
     where = next(p for p in (out, *out.absolute().parents) if p.exists())
     free = shutil.disk_usage(where).free
@@ -221,6 +219,18 @@ def _check_disk(out: Path, record: dict, episodes: list[EpisodePlan], force: boo
         raise DiskSpaceError(f"{where} has {_human(free)} free, the cache needs up to {_human(need)} plus a "
                              f"{_human(margin)} margin: free space, choose another --out (or --token-dtype int8), "
                              f"or pass --force to try anyway")
+
+
+def _recorded(out: Path) -> dict | None:
+    """The build record in `out`, None where there is none."""
+    path = out / v1.BUILD_CONFIG
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CacheConfigMismatch(f"{path}: not readable as JSON ({e}); the build record of this folder is "
+                                  f"damaged: build into another --out") from e
 
 
 def _cache_entries(out: Path) -> list[Path]:
@@ -237,11 +247,7 @@ def _claim(out: Path, record: dict, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise CacheConfigMismatch(f"--out {out} is a file, not a directory")
     if path.is_file():
-        try:
-            existing = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise CacheConfigMismatch(f"{path}: not readable as JSON ({e}); the build record of this folder is "
-                                      f"damaged: build into another --out") from e
+        existing = _recorded(out)
         if existing == record:
             return
         if not overwrite:

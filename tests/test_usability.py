@@ -14,6 +14,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 import cli
+from cache_schemas import open_cache
 from common.progress import LineProgress
 from common.records import describe_differences
 from conftest import cache_args
@@ -76,6 +77,9 @@ def test_overwrite_of_a_cache_keeps_the_users_files_in_it(cache_dir, raw_suite, 
     result = run(*cache_args(raw_suite, copy, tiny_encoders, "--drop-noops", "--overwrite"))
     assert result.exit_code == 0, result.output
     assert (copy / "notes.txt").read_text() == "mine"
+    # The disk check counts every frame: the other configuration's complete shards are not kept.
+    frames = open_cache(copy).manifest["counts"]["frames"]
+    assert "projected size" in result.output and f": {frames} frames still to write" in result.output
 
 
 # ---- one line for every refusal -------------------------------------------------------------------------
