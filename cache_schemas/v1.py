@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ConfigError
+
 SCHEMA_NAME = "worlddit-cache"
 
 MANIFEST = "manifest.json"
@@ -65,11 +67,11 @@ def target_subgrid(rgb_target: dict, per_camera: int) -> list[int]:
     (`worlddit train --rgb-patches 16`: 16 of the 64). All of them when per_camera is the cache's count."""
     rows, side = list(rgb_target["rows"]), math.isqrt(per_camera)
     if side * side != per_camera or not 1 < side <= len(rows):
-        raise ValueError(f"{per_camera} RGB patches per camera: need a square number between 4 and "
-                         f"{len(rows) ** 2} (the cache keeps a {len(rows)}x{len(rows)} grid)")
+        raise ConfigError(f"{per_camera} RGB patches per camera: need a square number between 4 and "
+                          f"{len(rows) ** 2} (the cache keeps a {len(rows)}x{len(rows)} grid)")
     sub = evenly_spaced(rows[0], rows[-1], side)
     if not set(sub) <= set(rows):
-        raise ValueError(f"a {side}x{side} RGB grid (rows {sub}) is not part of the cache's (rows {rows})")
+        raise ConfigError(f"a {side}x{side} RGB grid (rows {sub}) is not part of the cache's (rows {rows})")
     at = [rows.index(r) for r in sub]
     return [i * len(rows) + j for i in at for j in at]
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import ConfigError
+from common.errors import ConfigError, UserError
 from demos.record import find_plan
 from demos.runs import (EPISODES_DIR, claim_episode_dir, config_record, episode_file, finished_run,
                         load_episode_file, requested_init_states, run_per_task, save_episode_file)
@@ -80,7 +80,7 @@ def record_frames(cfg: DemoFramesConfig) -> dict:
         runs = [load_episode_file(episode_file(out, task_index, i)) for i in init_indices]
         used = [meta["init_index"] for meta, arrays in runs if len(arrays[FRAME_KEYS[0]])]
         if not used:
-            raise RuntimeError(f"{task.name}: the expert failed from every init state; no frames")
+            raise UserError(f"{task.name}: the expert failed from every init state; no frames")
         frames = {key: np.concatenate([arrays[key] for _, arrays in runs]) for key in FRAME_KEYS}
         path = out / f"{task.name}{FRAMES_SUFFIX}"
         write_frames_file(path, frames, image_convention=IMAGE_CONVENTION,

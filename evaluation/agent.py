@@ -13,6 +13,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from common.errors import ConfigError
 from evaluation.ensemble import TemporalEnsembler, binarize_gripper
 from evaluation.workers import Observation
 from model.batch import CAMERAS, PRIMARY_TOKENS, STATE_EE, STATE_GRIPPER, STATES, TEXT_EMBEDS, WRIST_TOKENS
@@ -45,7 +46,7 @@ class Agent:
     def __init__(self, policy, image_encoder, text_encoder, device: torch.device, ensemble_k: float = ENSEMBLE_K,
                  seed: int = 0):
         if policy.config.horizon < EXECUTED_ACTIONS:
-            raise ValueError(f"policy horizon {policy.config.horizon} < {EXECUTED_ACTIONS} executed actions")
+            raise ConfigError(f"policy horizon {policy.config.horizon} < {EXECUTED_ACTIONS} executed actions")
         self.policy, self.image_encoder, self.text_encoder = policy, image_encoder, text_encoder
         self.device, self.ensemble_k = torch.device(device), ensemble_k
         self.generator = torch.Generator(self.device).manual_seed(seed)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.errors import UserError
+
 from simulator.protocol import (
     CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, IMAGE_CONVENTION, MAX_POLICY_STEPS, SETTLE_ACTION, SETTLE_STEPS,
 )
@@ -43,9 +45,9 @@ class LiberoEnv:
         from robosuite import macros
 
         if macros.IMAGE_CONVENTION != IMAGE_CONVENTION:  # a macros_private.py can change it
-            raise RuntimeError(f"robosuite renders in the {macros.IMAGE_CONVENTION!r} image convention "
-                               f"(robosuite.macros.IMAGE_CONVENTION), but the protocol and LIBERO's data use "
-                               f"{IMAGE_CONVENTION!r}: set it back in robosuite's macros_private.py")
+            raise UserError(f"robosuite renders in the {macros.IMAGE_CONVENTION!r} image convention "
+                            f"(robosuite.macros.IMAGE_CONVENTION), but the protocol and LIBERO's data use "
+                            f"{IMAGE_CONVENTION!r}: set it back in robosuite's macros_private.py")
 
         self.suite = suite
         self.task: TaskInfo = task_info(suite, task_index)

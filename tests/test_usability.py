@@ -99,6 +99,10 @@ def test_each_usual_mistake_is_one_line(cache_dir, trained, raw_suite, tiny_enco
         (["eval", ckpt, "--suite", "libero_spatial", "--out", tmp_path / "e", "--episodes-per-task", "60"],
          ["init states"]),
         (["eval", ckpt, "--suite", "libero_spatial", "--out", tmp_path / "e", "--tasks", "x"], ["integers"]),
+        (["train", "--cache", cache_dir, "--out", tmp_path / "r", "--preset", "tiny", "--batch-size", "500"],
+         ["fewer than one global batch", "--batch-size"]),
+        (["train", "--cache", cache_dir, "--out", tmp_path / "r", "--preset", "tiny", "--rgb-patches", "10"],
+         ["need a square number"]),
         (["params", "--preset", "big"], ["'big'"]),
         (["trian"], ["train"]),
     ]

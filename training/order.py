@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.errors import ConfigError
+
 from training.data import WindowIndex
 
 
@@ -40,10 +42,11 @@ class DataOrder:
         self.windows = self.index.windows("train")
         self.episodes = self.index.episodes_of("train")
         if len(self.windows) == 0:
-            raise ValueError("the train split has no full windows (episodes too short for C + H steps?)")
+            raise ConfigError("the train split has no full windows (episodes too short for C + H steps?)")
         if self.steps_per_epoch < 1:
-            raise ValueError(f"{len(self.windows)} train windows are fewer than one global batch "
-                             f"({self.batch_size} x {self.grad_accum} x {self.world} ranks)")
+            raise ConfigError(f"{len(self.windows)} train windows are fewer than one global batch "
+                              f"({self.batch_size} x {self.grad_accum} x {self.world} ranks): lower --batch-size or "
+                              f"--global-batch")
 
     @property
     def per_rank_step(self) -> int:
