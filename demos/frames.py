@@ -26,6 +26,10 @@ from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
 from simulator.protocol import CAMERA_SIZE
 
 
+class ExpertFailed(UserError, RuntimeError):
+    """The scripted expert succeeded from none of a task's init states: there are no frames to render."""
+
+
 @dataclass
 class DemoFramesConfig:
     """`worlddit demo-frames`: the clean expert's camera frames, for pretraining the demo's image encoder."""
@@ -80,7 +84,7 @@ def record_frames(cfg: DemoFramesConfig) -> dict:
         runs = [load_episode_file(episode_file(out, task_index, i)) for i in init_indices]
         used = [meta["init_index"] for meta, arrays in runs if len(arrays[FRAME_KEYS[0]])]
         if not used:
-            raise UserError(f"{task.name}: the expert failed from every init state; no frames")
+            raise ExpertFailed(f"{task.name}: the expert failed from every init state; no frames")
         frames = {key: np.concatenate([arrays[key] for _, arrays in runs]) for key in FRAME_KEYS}
         path = out / f"{task.name}{FRAMES_SUFFIX}"
         write_frames_file(path, frames, image_convention=IMAGE_CONVENTION,

@@ -32,6 +32,10 @@ def env_class_name(task: TaskInfo) -> str:
     return TASK_MAPPING[task.problem_name].__name__
 
 
+class ImageConventionError(UserError, RuntimeError):
+    """robosuite is configured to render in another image convention than the protocol's."""
+
+
 class LiberoEnv:
     """One LIBERO task. `reset(init_index)` puts the scene in the protocol's first state for that init state.
 
@@ -45,9 +49,9 @@ class LiberoEnv:
         from robosuite import macros
 
         if macros.IMAGE_CONVENTION != IMAGE_CONVENTION:  # a macros_private.py can change it
-            raise UserError(f"robosuite renders in the {macros.IMAGE_CONVENTION!r} image convention "
-                            f"(robosuite.macros.IMAGE_CONVENTION), but the protocol and LIBERO's data use "
-                            f"{IMAGE_CONVENTION!r}: set it back in robosuite's macros_private.py")
+            raise ImageConventionError(f"robosuite renders in the {macros.IMAGE_CONVENTION!r} image convention "
+                                       f"(robosuite.macros.IMAGE_CONVENTION), but the protocol and LIBERO's data use "
+                                       f"{IMAGE_CONVENTION!r}: set it back in robosuite's macros_private.py")
 
         self.suite = suite
         self.task: TaskInfo = task_info(suite, task_index)
