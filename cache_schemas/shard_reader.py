@@ -29,7 +29,7 @@ from pathlib import Path
 
 import crc32c
 import numpy as np
-from numcodecs import zstd
+import zstandard
 
 from cache_schemas.validate import CacheError
 
@@ -37,6 +37,9 @@ _BYTES = ({"name": "bytes", "configuration": {"endian": "little"}}, {"name": "by
 _CRC = {"name": "crc32c"}
 _INDEX_CODECS = [_BYTES[0], _CRC]
 _MISSING = np.uint64(2**64 - 1)  # the sharding spec's offset/length of an absent chunk
+# One zstd decompression context per thread, reused: numcodecs' one-shot call sets a context up for every
+# chunk, a cost of the order of decompressing one frame's pixel patches.
+_ZSTD = threading.local()
 
 
 def _crc_ok(data, stored: int) -> bool:
@@ -221,15 +224,22 @@ class FrameArray:
             if not _crc_ok(chunk[:-4], int.from_bytes(chunk[-4:], "little")):
                 raise CacheError(f"{self.path}: frame {frame}: crc32c mismatch (corrupt data)")
             self._verified[frame] = True
+        context = getattr(_ZSTD, "context", None) or _zstd_context()
         try:
-            zstd.decompress(chunk[:-4], into)
-        except RuntimeError as e:
+            if context.stream_reader(chunk[:-4]).readinto(into) != len(into):
+                raise zstandard.ZstdError(f"fewer than the frame's {len(into)} bytes")
+        except zstandard.ZstdError as e:
             raise CacheError(f"{self.path}: frame {frame}: cannot be decompressed ({e})") from None
 
     def _preadv(self, fd: int, buffers: list, offset: int) -> None:
         want = sum(len(b) for b in buffers)
         if os.preadv(fd, buffers, offset) != want:
             raise CacheError(f"{self.path}: short read at byte {offset} (truncated data file)")
+
+
+def _zstd_context() -> zstandard.ZstdDecompressor:
+    _ZSTD.context = zstandard.ZstdDecompressor()
+    return _ZSTD.context
 
 
 def open_frame_array(path: Path) -> FrameArray | None:

@@ -403,4 +403,15 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
     (path / "c" / "2" / "0" / "0").unlink()
     with pytest.raises(CacheError, match="data file missing"):
         open_frame_array(path)[15:17]
+    # a zstd chunk whose checksum matches but whose payload does not decode (written so by a faulty writer)
+    targets = cache.shard_dir(0) / "rgb_target" / "primary"
+    chunk = targets / "c" / "0" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    offset, length = (int(v) for v in np.frombuffer(data[-(8 * 16 + 4):-4], "<u8").reshape(8, 2)[0])
+    payload = bytes(data[offset:offset + length - 4])
+    body = payload[:len(payload) // 2] + bytes(len(payload) - len(payload) // 2)  # a zstd frame cut short
+    data[offset:offset + length] = body + real_crc(body).to_bytes(4, "little")
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(CacheError, match="frame 0: cannot be decompressed"):
+        open_frame_array(targets)[0:1]
     assert open_frame_array(out / "text.zarr" / "text_embeds") is None  # not a frame array: Zarr reads it
