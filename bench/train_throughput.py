@@ -33,7 +33,7 @@ from pipeline.preprocess import preprocess_frames, rgb_targets
 from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders
 from training import TrainConfig, Trainer
-from training.loader import Preloaded, bytes_per_window, micro_batches
+from training.loader import EpisodeFrames, bytes_per_window, micro_batches
 from training.order import DataOrder
 
 BENCH_VIT = "vit_embed768_patch16_224"
@@ -121,7 +121,7 @@ def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float,
     """(windows/s of epoch 0, windows/s of epoch 1, bytes/window, preloaded windows/s, preload seconds) of one
     mode's micro-batches, nothing else done. Epoch 0 also verifies every frame's checksum and warms the
     recycled batch memory up, as any run's first epoch does; epoch 1 is the steady state of the epochs after
-    it. Preloaded: the same epoch-1 batches gathered from host memory."""
+    it. Preloaded (`EpisodeFrames` of the train split): the same epoch-1 batches gathered from host memory."""
     order = DataOrder(index, mode, batch_size=batch_size, grad_accum=1, seed=0, shuffle_episodes=4)
 
     def rate(epoch: int, preload=None) -> float:
@@ -131,7 +131,7 @@ def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float,
         return n / (time.perf_counter() - start)
     rates = [rate(0), rate(1)]
     start = time.perf_counter()
-    store = Preloaded(order, torch.device("cpu"), workers)
+    store = EpisodeFrames(order.index, order.episodes, torch.device("cpu"), workers)
     load_s = time.perf_counter() - start
     return rates[0], rates[1], bytes_per_window(index, mode), rate(1, store), load_s
 

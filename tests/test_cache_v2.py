@@ -28,7 +28,7 @@ from pipeline.preprocess import TARGET_ROWS, preprocess_frames, rgb_targets
 from pipeline.shard_writer import DiskFullError
 from training import TrainConfig, Trainer, train
 from training.data import Geometry, WindowBatches, WindowIndex
-from training.loader import Preloaded, micro_batches
+from training.loader import EpisodeFrames, micro_batches
 from training.order import DataOrder
 
 
@@ -133,14 +133,24 @@ def test_preloaded_batches_equal_streamed_ones(caches, pad_start):
     index = WindowIndex([open_cache(caches["int8"])], Geometry(pad_start=pad_start))
     for mode in ("window", "episode"):
         order = DataOrder(index, mode, batch_size=3, grad_accum=2, seed=5, shuffle_episodes=2)
-        store = Preloaded(order, torch.device("cpu"), workers=2)
-        assert Preloaded.nbytes(order) == sum(t.numel() * t.element_size() for t in store.store.values())
+        store = EpisodeFrames(index, order.episodes, torch.device("cpu"), workers=2)
+        assert EpisodeFrames.nbytes(index, order.episodes) == sum(t.numel() * t.element_size()
+                                                                  for t in store.store.values())
         for start in (0, 3):  # from an epoch's start, and resumed mid-epoch
+            if mode == "window":
+                windows = order.window_stream(1)
+            else:  # buffers of 2 episodes, the micro-batches of 3 windows spanning two of them at times
+                windows = np.concatenate([w for _, w in order.episode_groups(1)])
+            windows = windows[start * 3:order.steps_per_epoch * 6]
+            # read window by window from the files: the reference for streaming and preloaded alike
+            read = [WindowBatches(index, raw=True).fill(windows[i:i + 3]) for i in range(0, len(windows), 3)]
             streamed = list(micro_batches(order, 1, start, workers=2))
             gathered = list(micro_batches(order, 1, start, workers=2, preload=store))
-            assert len(streamed) == len(gathered) == order.steps_per_epoch * 2 - start
-            for a, b in zip(streamed, gathered, strict=True):
-                assert set(a) == set(b) and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
+            assert len(read) == len(streamed) == len(gathered) == order.steps_per_epoch * 2 - start
+            for a, b, c in zip(read, streamed, gathered, strict=True):
+                for other in (b, c):
+                    assert set(a) == set(other) and all(a[k].dtype == other[k].dtype and torch.equal(a[k], other[k])
+                                                        for k in a)
         # the GPU's path (by index on the store's device), here on the CPU store: the same batch
         windows = order.window_stream(0)[:8] if mode == "window" else order.episode_groups(0)[0][1][:8]
         a, b = WindowBatches(index, raw=True).fill(windows), store.index_gather(windows)

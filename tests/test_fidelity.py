@@ -30,8 +30,8 @@ from test_model import CFG, make_batch, make_stats, randomized
 from test_train import edited_copy, tiny
 from training import TrainConfig, Trainer, train
 from training.checkpoint import CheckpointError
-from training.data import Geometry, WindowBatches, WindowIndex, read_episode
-from training.loader import micro_batches
+from training.data import Geometry, WindowBatches, WindowIndex
+from training.loader import EpisodeFrames, micro_batches
 
 
 # ---- the global batch ------------------------------------------------------------------------------------
@@ -209,7 +209,8 @@ def test_the_evaluators_first_context_is_a_start_padded_training_window(cache_di
 
     w = int(np.flatnonzero((padded.window_episode == ep) & (padded.window_start == -2))[0])
     batches = WindowBatches(padded)
-    read, cut = batches.fill([w]), batches.cut([w], {ep: read_episode(padded, ep)})
+    read = batches.fill([w])
+    cut = padded.decode(EpisodeFrames(padded, np.array([ep]), torch.device("cpu")).gather([w]))  # episode mode's
     for key in ("primary_tokens", "wrist_tokens", "state_ee", "state_gripper"):
         assert torch.equal(seen[key].to(read[key].dtype), read[key]), key
     # the instruction is no frame of the window (the cache embeds all of a suite's in one batch: float noise)

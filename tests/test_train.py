@@ -25,9 +25,9 @@ from conftest import build_train_cache
 from pipeline.synthetic import make_raw_suite
 from training import TrainConfig, Trainer, train
 from training.checkpoint import CheckpointError, checkpoint_dirs, load_train_state
-from training.data import Geometry, HostMemory, WindowBatches, WindowIndex, pooled_stats, read_episode
+from training.data import Geometry, HostMemory, WindowBatches, WindowIndex, pooled_stats
 from common.threads import ordered_map
-from training.loader import bytes_per_window, micro_batches
+from training.loader import EpisodeFrames, bytes_per_window, micro_batches
 from training.order import DataOrder
 
 def edited_copy(cache: Path, out: Path, edit) -> Path:
@@ -81,8 +81,9 @@ def test_sample_follows_the_batch_contract(cache_dir):
     np.testing.assert_array_equal(s["rgb_target"][64:], cache.frames(e, "rgb_target/wrist", i + 7, i + 8)[0])
     task = cache.episodes["task_index"][cache.episodes["episode_index"] == e][0]
     np.testing.assert_array_equal(s["text_embeds"], cache.text_embeds[task])
-    # the episode buffer cuts the very same window
-    b = {k: v[0] for k, v in batches.cut([w], {ep: read_episode(index, ep)}).items()}
+    # an episode buffer (episode mode) gives the very same window
+    buffer = EpisodeFrames(index, np.array([ep]), torch.device("cpu"))
+    b = {k: v[0] for k, v in index.decode(buffer.gather([w])).items()}
     assert all(torch.equal(s[k], b[k]) for k in s)
 
 

@@ -60,10 +60,6 @@ class Geometry:
         pad = min(n, max(0, -first))
         return first + pad, first + n, pad
 
-    def buffer_start(self, offset: int) -> int:
-        """The first frame `read_episode` keeps of an array read at `offset` (Geometry.reads())."""
-        return max(0, self.first_start + offset)
-
     def reads(self) -> list[FrameRead]:
         """What a window reads of each cache array, relative to its start u."""
         c, h = self.context_steps, self.horizon
@@ -143,26 +139,33 @@ def pooled_stats(caches: Sequence[Cache]) -> dict:
 
 
 class HostMemory:
-    """Recycled CPU memory for batches: a buffer goes back to the pool when the last tensor viewing it is
-    freed (torch.from_numpy keeps the array alive exactly that long), so reuse is never visible to a
-    consumer. Fresh memory costs a page fault per 4 KiB on first touch, a large share of a batch's cost;
-    CUDA's pinned memory is recycled by torch's caching host allocator instead."""
+    """Recycled CPU memory for batches and episode buffers: a buffer goes back to the pool when the last tensor
+    viewing it is freed (torch.from_numpy keeps the array alive exactly that long), so reuse is never visible
+    to a consumer. Fresh memory costs a page fault per 4 KiB on first touch, a large share of a batch's cost;
+    CUDA's pinned memory is recycled by torch's caching host allocator instead. Sizes are rounded up to one of
+    eight classes per power of two (at most 1/8 unused), so buffers of episodes of different lengths recycle."""
 
     def __init__(self, keep: int = 16):
         self.keep, self.free, self.lock = keep, defaultdict(list), threading.Lock()
 
+    @staticmethod
+    def size_class(nbytes: int) -> int:
+        step = 1 << max(0, nbytes.bit_length() - 4)
+        return -(-nbytes // step) * step
+
     def empty(self, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
         nbytes = math.prod(shape) * dtype.itemsize
+        size = self.size_class(nbytes)
         with self.lock:
-            raw = self.free[nbytes].pop() if self.free[nbytes] else np.empty(nbytes, np.uint8)
-        array = raw.view(torch.empty(0, dtype=dtype).numpy().dtype).reshape(shape)
-        weakref.finalize(array, self._release, nbytes, raw)
+            raw = self.free[size].pop() if self.free[size] else np.empty(size, np.uint8)
+        array = raw[:nbytes].view(torch.empty(0, dtype=dtype).numpy().dtype).reshape(shape)
+        weakref.finalize(array, self._release, size, raw)
         return torch.from_numpy(array)
 
-    def _release(self, nbytes: int, raw: np.ndarray) -> None:
+    def _release(self, size: int, raw: np.ndarray) -> None:
         with self.lock:
-            if len(self.free[nbytes]) < self.keep:
-                self.free[nbytes].append(raw)
+            if len(self.free[size]) < self.keep:
+                self.free[size].append(raw)
 
 
 class WindowIndex:
@@ -301,24 +304,12 @@ class WindowBatches:
                 repeat_first(slots[r.key], pad)
         return self._assemble(windows, pin, read)
 
-    def cut(self, windows: Sequence[int], episodes: dict[int, dict[str, torch.Tensor]], pin: bool = False
-            ) -> dict[str, torch.Tensor]:
-        """The micro-batch of `windows` cut from buffered episodes (`read_episode` items): one copy per array
-        and window. numpy's copy: one thread per loader thread (torch's would fan out to its intra-op pool)."""
-        def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
-            for r in self.index.reads:
-                (lo, hi, pad), base = self.index.geometry.clamp(u + r.offset, r.count), \
-                    self.index.geometry.buffer_start(r.offset)
-                np.copyto(slots[r.key][pad:], episodes[ep][r.array][lo - base:hi - base].numpy())
-                repeat_first(slots[r.key], pad)
-        return self._assemble(windows, pin, copy)
-
     def take(self, windows: Sequence[int], frames: dict[str, np.ndarray], first: np.ndarray, pin: bool = False
              ) -> dict[str, torch.Tensor]:
         """The micro-batch of `windows` copied from arrays holding whole episodes back to back in memory
-        (`training.loader.Preloaded`), episode row ep's frame 0 at `first[ep]`: one slice copy per array and
-        window (numpy's, as in `cut`: a gather by index fanned out to torch's thread pool ran several times
-        slower on a loaded CPU)."""
+        (`training.loader.EpisodeFrames`), episode row ep's frame 0 at `first[ep]`: one slice copy per array and
+        window, numpy's: one thread per loader thread (a gather by index fanned out to torch's thread pool ran
+        several times slower on a loaded CPU)."""
         def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
             for r in self.index.reads:
                 lo, hi, pad = self.index.geometry.clamp(u + r.offset, r.count)
@@ -335,15 +326,3 @@ class WindowBatches:
             copy_window(ep, int(self.index.window_start[w]), self.slots(arrays, j))
             arrays[TEXT_EMBEDS][j] = self.index.text_embeds(ep)
         return batch if self.raw else self.index.decode(batch)
-
-
-def read_episode(index: WindowIndex, ep: int) -> dict[str, torch.Tensor]:
-    """The frames all windows of episode row `ep` need, one read per array (each frame read once): array ->
-    frames from Geometry.buffer_start of its offset on (what `WindowBatches.cut` indexes)."""
-    n, out, fields, first = int(index.windows_per_episode[ep]), {}, index.frame_fields(), index.geometry.first_start
-    for a, (lo, hi) in index.ranges(first, first + n).items():
-        shape, dtype = fields[a]
-        lo = max(0, lo)
-        out[a] = index.memory.empty((hi - lo, *shape), dtype)
-        index.read(ep, a, lo, hi, out=out[a].numpy())
-    return out

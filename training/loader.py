@@ -1,26 +1,28 @@
 """Micro-batch iterators over a DataOrder, from any position of an epoch.
 
-Loading is reads and copies, both of which release the GIL (`os.preadv`, numpy copies), so it runs in
-threads of the training process: no worker processes, no shared-memory hand-over, no pickling. Every batch
-is allocated whole (pinned for CUDA) and filled in place, with the values as stored (uint8 RGB pixels, int8 or
-float16 tokens): the trainer decodes them on its device (`WindowIndex.decode`).
+Loading is reads and copies, both of which release the GIL (`os.preadv`, zstd, numpy copies), so it runs in
+threads of the training process: no worker processes, no shared-memory hand-over, no pickling. Batches hold the
+values as stored (uint8 RGB pixels, int8 or float16 tokens): the trainer decodes them on its device
+(`WindowIndex.decode`).
 
-window mode: `workers` threads fill whole micro-batches; each window's frames are read by the kernel straight
-  into its slot (one slice read per image-token / RGB-target array per window; a context frame is read again
-  by each of the C windows that hold it).
-episode mode: threads read whole episodes, one buffer of `shuffle_episodes` ahead (each frame read once per
-  pass), and other threads cut the windows of the buffered episodes in the shuffled order, one copy per
-  window and array.
-preloaded (`--preload host|device`, `Preloaded`): the train split's stored frames are read once into one
-  tensor per array, in host memory or the training device's; each micro-batch of either mode is gathered from
-  them by index (no file I/O per step), the same windows in the same order as streaming, so the same weights.
-  Every rank holds the whole train split: window mode's global permutation gives every rank windows of any
-  episode, and episode mode deals the episodes anew each epoch, so a rank's share is not fixed."""
+window mode: `workers` threads fill whole micro-batches (pinned for CUDA); each window's frames are read by the
+  kernel straight into its slot (one slice read per image-token / RGB-target array per window; a context frame
+  is read again by each of the C windows that hold it).
+episode mode: each buffer of `shuffle_episodes` whole episodes is read once (`EpisodeFrames`, each frame read
+  once per pass) on the training device, the next buffer while the current one is used, and the windows of the
+  buffer are gathered from it in the shuffled order: by slice copies in `workers` threads on the CPU, by index
+  on a GPU, so that on a GPU node the host only reads (each frame once) and the device forms the batches.
+preloaded (`--preload host|device`): the train split's stored frames are read once (`EpisodeFrames` of every
+  train episode), in host memory or the training device's; each micro-batch of either mode is gathered from
+  them (no file I/O per step), the same windows in the same order as streaming, so the same weights. Every rank
+  holds the whole train split: window mode's global permutation gives every rank windows of any episode, and
+  episode mode deals the episodes anew each epoch, so a rank's share is not fixed."""
 
 from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 from typing import Iterator
 
@@ -30,7 +32,7 @@ import torch
 from common.distributed import Dist
 from common.threads import ordered_map
 from model.batch import RGB_TARGET, TEXT_EMBEDS
-from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex, read_episode
+from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex
 from training.order import DataOrder
 
 Batch = dict[str, torch.Tensor]
@@ -46,14 +48,17 @@ def _chunks(windows, size: int) -> list:
 
 
 def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pin: bool = False,
-                  preload: "Preloaded | None" = None) -> Iterator[Batch]:
+                  preload: "EpisodeFrames | None" = None, device: torch.device | None = None) -> Iterator[Batch]:
     """This rank's micro-batches of `epoch`, beginning with micro-batch number `start` of the epoch (gathered
-    from `preload` when given, else read from the caches)."""
+    from `preload` when given, else read from the caches; episode mode's buffers on `device`, the CPU if
+    None)."""
     first = start * order.batch_size
-    batches = WindowBatches(order.index, raw=True)
     if order.mode == "window":
         stream = order.window_stream(epoch)[first:]
-        fill = partial(batches.fill, pin=pin) if preload is None else partial(preload.gather, pin=pin)
+        if preload is None:
+            fill = partial(WindowBatches(order.index, raw=True).fill, pin=pin)
+        else:
+            fill = partial(preload.gather, pin=pin)
         yield from ordered_map(fill, _chunks(stream, order.batch_size), workers, 2 * workers)
         return
     groups = _episode_groups_from(order, epoch, first)
@@ -62,8 +67,7 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
         yield from ordered_map(partial(preload.gather, pin=pin), _chunks(stream, order.batch_size), workers,
                                2 * workers)
         return
-    cuts = _episode_cuts(order.index, groups, order.batch_size, workers, order.shuffle_episodes)
-    yield from ordered_map(lambda job: batches.cut(*job, pin=pin), cuts, workers, 2 * workers)
+    yield from _buffered_batches(order.index, groups, order.batch_size, workers, pin, device or torch.device("cpu"))
 
 
 def _episode_groups_from(order: DataOrder, epoch: int, first: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -78,29 +82,69 @@ def _episode_groups_from(order: DataOrder, epoch: int, first: int) -> list[tuple
     return groups
 
 
-class Preloaded:
-    """The train split's stored frames, one tensor per array on `device` (host memory: the CPU), read once;
-    `gather(windows)` forms a micro-batch, equal to `WindowBatches(raw=True).fill(windows)`: on the CPU by
-    slice copies into a whole batch (pinned for CUDA), on a GPU by index on the GPU (`index_gather`)."""
+def _buffered_batches(index: WindowIndex, groups, batch_size: int, workers: int, pin: bool,
+                      device: torch.device) -> Iterator[Batch]:
+    """Episode mode from the caches: buffer g + 1 is read (in one background thread, its reads in `workers`
+    threads) while the micro-batches of buffer g are gathered (in `workers` threads). A micro-batch that spans
+    two buffers is gathered from both. The gathering jobs wait for their buffers themselves, so a batch ready
+    is never held back by a read still running."""
+    reader = ThreadPoolExecutor(1, thread_name_prefix="episode-buffer")
+    load = partial(EpisodeFrames, index, device=device, workers=workers, recycle=True)
 
-    def __init__(self, order: DataOrder, device: torch.device, workers: int = 0):
-        index, self.index, self.device = order.index, order.index, device
-        eps = order.episodes
-        lengths = index.episodes["length"][eps]
+    def jobs() -> Iterator[list[tuple[Future, np.ndarray]]]:
+        buffers = [reader.submit(load, groups[0][0])] if groups else []
+        pending: list[tuple[Future, np.ndarray]] = []  # pieces of the next micro-batch
+        for g, (_, windows) in enumerate(groups):
+            if g + 1 < len(groups):  # one buffer ahead
+                buffers.append(reader.submit(load, groups[g + 1][0]))
+            buffer, buffers[g] = buffers[g], None  # held by the jobs that use it, and freed after them
+            taken = 0
+            while taken < len(windows):
+                need = batch_size - sum(len(w) for _, w in pending)
+                pending.append((buffer, windows[taken:taken + need]))
+                taken += need
+                if sum(len(w) for _, w in pending) == batch_size:
+                    yield pending
+                    pending = []
+        if pending:
+            yield pending
+
+    def gather(pieces: list[tuple[Future, np.ndarray]]) -> Batch:
+        parts = [buffer.result().gather(windows, pin) for buffer, windows in pieces]
+        return parts[0] if len(parts) == 1 else {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+    try:
+        yield from ordered_map(gather, jobs(), workers, 2 * workers)
+    finally:
+        reader.shutdown(wait=True, cancel_futures=True)
+
+
+class EpisodeFrames:
+    """The stored frames of episode rows `episodes` of an index, one tensor per array holding them back to
+    back on `device` (host memory: the CPU), read once; `gather(windows)` forms a micro-batch of windows of
+    those episodes, equal to `WindowBatches(raw=True).fill(windows)`: on the CPU by slice copies into a whole
+    batch (pinned for CUDA), on a GPU by index on the GPU (`index_gather`). The store of `--preload` (every
+    train episode) and episode mode's buffers (`shuffle_episodes` episodes)."""
+
+    def __init__(self, index: WindowIndex, episodes: np.ndarray, device: torch.device, workers: int = 0,
+                 recycle: bool = False):
+        self.index, self.device, self.recycle = index, device, recycle
+        lengths = index.episodes["length"][episodes]
         self.first = np.zeros(len(index.episodes["length"]), np.int64)  # episode row -> its frame 0 here
-        self.first[eps] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        self.first[episodes] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         self.fields = index.frame_fields()
-        # one array at a time in host memory, then moved: a device preload never holds the split twice
-        self.store = {a: self._read(a, eps, lengths, workers).to(device) for a in self.fields}
-        text = np.stack([index.text_embeds(ep) for ep in range(len(self.first))])
-        self.text = torch.from_numpy(text).to(device)
+        # one array at a time in host memory, then moved: a device store never holds its frames twice
+        self.store = {a: self._read(a, episodes, lengths, workers).to(device) for a in self.fields}
         self.batches = WindowBatches(index, raw=True)
         self.host = {a: t.numpy() for a, t in self.store.items()} if device.type == "cpu" else None
+        self._text = None
 
     def _read(self, a: str, eps: np.ndarray, lengths: np.ndarray, workers: int) -> torch.Tensor:
-        """Array `a` of episodes `eps`, back to back, read in `workers` threads."""
+        """Array `a` of episodes `eps`, back to back, read in `workers` threads (into the index's recycled host
+        memory with `recycle`: the buffers that episode mode reads again and again)."""
         shape, dtype = self.fields[a]
-        host = torch.empty((int(lengths.sum()), *shape), dtype=dtype)
+        frames = (int(lengths.sum()), *shape)
+        host = self.index.memory.empty(frames, dtype) if self.recycle else torch.empty(frames, dtype=dtype)
         view = host.numpy()
 
         def load(i: int) -> None:
@@ -111,10 +155,9 @@ class Preloaded:
         return host
 
     @staticmethod
-    def nbytes(order: DataOrder) -> int:
-        """Bytes the train split's stored frames take in memory."""
-        frames = int(order.index.episodes["length"][order.episodes].sum())
-        return frames * sum(order.index.frame_bytes().values())
+    def nbytes(index: WindowIndex, episodes: np.ndarray) -> int:
+        """Bytes the stored frames of `episodes` take in memory."""
+        return int(index.episodes["length"][episodes].sum()) * sum(index.frame_bytes().values())
 
     def gather(self, windows, pin: bool = False) -> Batch:
         """The micro-batch of window ids `windows`, as stored, on this store's device (pinned when asked and
@@ -140,16 +183,19 @@ class Preloaded:
             else:
                 batch[r.key] = x
         batch[RGB_TARGET] = torch.cat(targets, dim=1)
-        batch[TEXT_EMBEDS] = self.text[torch.from_numpy(ep).to(self.device)]
+        if self._text is None:  # every task's embedding, on the device once
+            text = np.stack([index.text_embeds(e) for e in range(len(self.first))])
+            self._text = torch.from_numpy(text).to(self.device)
+        batch[TEXT_EMBEDS] = self._text[torch.from_numpy(ep).to(self.device)]
         return batch
 
 
-def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, log=print) -> Preloaded | None:
+def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, log=print) -> EpisodeFrames | None:
     """The `--preload` store for `mode` (none, host, device, or auto: device where the split fits
     AUTO_DEVICE_SHARE of the GPU's free memory, else host where one copy per rank on this host (torchrun's
     LOCAL_WORLD_SIZE) fits AUTO_HOST_SHARE of its available memory, else none), or None for none. Says what
     it chose and its size."""
-    need = Preloaded.nbytes(order)
+    need = EpisodeFrames.nbytes(order.index, order.episodes)
     local_world = Dist.from_env().local_world
     if mode == "auto":
         host_free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
@@ -164,28 +210,11 @@ def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, l
     if mode == "none":
         return None
     start = time.perf_counter()
-    store = Preloaded(order, device if mode == "device" else torch.device("cpu"), workers)
+    store = EpisodeFrames(order.index, order.episodes, device if mode == "device" else torch.device("cpu"), workers)
     log(f"[train] preload {mode}: train split {need / 1e9:.2f} GB read into "
         f"{'device' if mode == 'device' else 'host'} memory in {time.perf_counter() - start:.1f} s "
         f"(every rank holds its own copy)")
     return store
-
-
-def _episode_cuts(index: WindowIndex, groups, batch_size: int, workers: int, buffer: int) -> Iterator:
-    """(windows of one micro-batch, the buffered episodes they are cut from), in consumption order."""
-    order = [int(e) for eps, _ in groups for e in eps]
-    episodes = ordered_map(partial(read_episode, index), order, workers, buffer)  # one buffer ahead
-    pending: list[int] = []
-    buffers: dict[int, Batch] = {}
-    for eps, windows in groups:
-        # a micro-batch may span two buffers: the previous one is kept until its last window is cut
-        buffers = {e: buffers[e] for e in {int(index.window_episode[w]) for w in pending}} | {
-            int(e): next(episodes) for e in eps}
-        for w in windows:
-            pending.append(int(w))
-            if len(pending) == batch_size:
-                yield pending, buffers
-                pending = []
 
 
 def eval_batches(index: WindowIndex, batch_size: int, max_batches, workers: int = 0, pin: bool = False

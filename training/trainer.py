@@ -336,7 +336,8 @@ class Trainer:
             while self.step < self.total_steps and not stopped:
                 epoch, position = divmod(self.step, self.steps_per_epoch)
                 if batches is None or position == 0:
-                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin, preload)
+                    batches = micro_batches(self.order, epoch, position * cfg.grad_accum, cfg.workers, pin, preload,
+                                            self.device)
                 since.append(self.train_step(batches))
                 bar.update(1)
                 done = self.step == self.total_steps
