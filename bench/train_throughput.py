@@ -2,8 +2,9 @@
 encoding (the frozen MAE ViT-B/16, random weights, run on the raw frames inside each step, as Seer trains), same
 batch and device, as a ratio beside the ratio FLOP counts predict. (2) Loader-only windows/s in both shuffle modes,
 as bytes/s against the raw read bandwidth of the cache's shard files at the same parallelism (goal >= 80%), in
-the steady state and in the first epoch (which also verifies every frame's checksum), and gathered from the
-train split preloaded in host memory (`--preload host`); beside them, the windows/s one GPU's step consumes at
+the steady state and in the first epoch (which also verifies every frame's checksum), gathered from the train
+split preloaded in host memory (`--preload host`), and episode mode's buffer reads alone (all the host does in
+episode mode on a GPU, which gathers the windows itself); beside them, the windows/s one GPU's step consumes at
 the paper preset (its FLOP per sample at a given share of a GPU's bf16 peak). Ends with `RESULT {json}`.
 
 The bench cache is written by stage one with a 0-block ViT of ViT-B/16's token layout and width (its tokens cost
@@ -136,6 +137,17 @@ def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float,
     return rates[0], rates[1], bytes_per_window(index, mode), rate(1, store), load_s
 
 
+def buffer_read_rate(index, workers: int) -> float:
+    """Windows/s of reading episode mode's epoch-1 buffers alone, one after another (`EpisodeFrames`): the
+    host's whole share of episode mode on a GPU, where the windows are gathered on the device."""
+    order = DataOrder(index, "episode", batch_size=1, grad_accum=1, seed=0, shuffle_episodes=4)
+    groups = order.episode_groups(1)
+    start = time.perf_counter()
+    for eps, _ in groups:
+        EpisodeFrames(index, eps, torch.device("cpu"), workers, recycle=True)
+    return sum(len(w) for _, w in groups) / (time.perf_counter() - start)
+
+
 def raw_read_rate(cache_dir: Path, readers: int, repeats: int = 3) -> float:
     """Bytes/s of plainly reading the shard files (page cache warm, as for the loader) with `readers` threads
     in parallel, one per loader worker, so that the loader is compared with reading at its own parallelism."""
@@ -198,6 +210,9 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
                 f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3),
                 f"{mode}_first_epoch_windows_per_s": round(first, 1),
                 f"{mode}_first_epoch_of_raw_read": round(first * bpw / raw_bps, 3)}
+    reads = buffer_read_rate(trainer.index, args.workers)
+    out |= {"episode_buffer_reads_windows_per_s": round(reads, 1),
+            "episode_buffer_reads_of_raw_read": round(reads * out["episode_bytes_per_window"] / raw_bps, 3)}
     return out
 
 
@@ -251,6 +266,8 @@ def main() -> None:
                      ("  preloaded (host)", f"{r[f'{m}_preloaded_windows_per_s']:10.1f} windows/s  "
                       f"= {r[f'{m}_preloaded_over_streaming']:.2f}x streaming "
                       f"(loaded in {r[f'{m}_preload_seconds']} s)")]
+        rows += [("  buffer reads alone", f"{r['episode_buffer_reads_windows_per_s']:10.1f} windows/s  "
+                  f"= {r['episode_buffer_reads_of_raw_read']:6.1%} of raw (the host's share on a GPU)")]
         need = r.get("paper_windows_per_s_per_gpu")
         if need:
             rows += [("paper step consumes", f"{need:10.1f} windows/s per GPU at {args.mfu:.0%} of "
