@@ -77,6 +77,10 @@ endif
 DEMO_STEPS      ?=
 DEMO_BATCH      ?=
 DEMO_SEED       ?= 0
+# Further options of stage one and stage two, e.g. DEMO_CACHE_FLAGS="--token-dtype int8" or
+# DEMO_TRAIN_FLAGS="--loss-reduction sum" (the runs of docs/DEMO_RESULTS.md's ablation tables).
+DEMO_CACHE_FLAGS ?=
+DEMO_TRAIN_FLAGS ?=
 # Recording workers and evaluation environments: one per core of this machine (training uses the GPU if any).
 DEMO_CORES      := $(shell nproc 2>/dev/null || echo 2)
 DEMO_WORKERS    ?= $(DEMO_CORES)
@@ -112,11 +116,11 @@ demo:
 	    --seed $(DEMO_MAE_SEED)
 	@echo "== 3/6 stage one: cache"
 	for set in $(DEMO_SETS); do $(WORLDDIT) cache $(DEMO)/raw_$$set --suite $(DEMO_SUITE) \
-	    --out $(DEMO)/cache_$$set $(DEMO_ENC) --val-fraction 0.05 --overwrite || exit 1; done
+	    --out $(DEMO)/cache_$$set $(DEMO_ENC) --val-fraction 0.05 --overwrite $(DEMO_CACHE_FLAGS) || exit 1; done
 	@echo "== 4/6 stage two: train"
 	$(WORLDDIT) train $(foreach s,$(DEMO_SETS),--cache $(DEMO)/cache_$(s)) \
 	    --out $(DEMO)/run --preset demo --seed $(DEMO_SEED) \
-	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) --resume
+	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) $(DEMO_TRAIN_FLAGS) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
 	$(DEMO_EVAL) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
 	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
