@@ -166,6 +166,8 @@ def test_host_memory_is_recycled_only_once_nothing_views_it():
     assert other.data_ptr() != address and float(view.sum()) == 5.0
     del view
     assert memory.empty((4, 5), torch.float32).data_ptr() == address
+    # a slightly smaller request (an episode a few frames shorter) takes the same buffer: sizes are classes
+    assert memory.empty((19,), torch.float32).data_ptr() == address
     assert memory.empty((2, 5), torch.float16).shape == (2, 5)  # another size: fresh memory
 
 
