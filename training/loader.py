@@ -21,6 +21,7 @@ preloaded (`--preload host|device`): the train split's stored frames are read on
 from __future__ import annotations
 
 import os
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
@@ -133,26 +134,42 @@ class EpisodeFrames:
         self.first = np.zeros(len(index.episodes["length"]), np.int64)  # episode row -> its frame 0 here
         self.first[episodes] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         self.fields = index.frame_fields()
-        # one array at a time in host memory, then moved: a device store never holds its frames twice
-        self.store = {a: self._read(a, episodes, lengths, workers).to(device) for a in self.fields}
+        self.store = self._read(episodes, lengths, workers)
         self.batches = WindowBatches(index, raw=True)
         self.host = {a: t.numpy() for a, t in self.store.items()} if device.type == "cpu" else None
         self._text = None
 
-    def _read(self, a: str, eps: np.ndarray, lengths: np.ndarray, workers: int) -> torch.Tensor:
-        """Array `a` of episodes `eps`, back to back, read in `workers` threads (into the index's recycled host
-        memory with `recycle`: the buffers that episode mode reads again and again)."""
-        shape, dtype = self.fields[a]
-        frames = (int(lengths.sum()), *shape)
-        host = self.index.memory.empty(frames, dtype) if self.recycle else torch.empty(frames, dtype=dtype)
-        view = host.numpy()
+    def _read(self, eps: np.ndarray, lengths: np.ndarray, workers: int) -> dict[str, torch.Tensor]:
+        """Every array of episodes `eps`, back to back, on the store's device: one (array, episode) read per job
+        in `workers` threads, all arrays in one pool (per-array pools leave threads idle at each array's end).
+        An array is moved to the device once its last episode is read, so a device store holds at most the
+        arrays in flight in host memory, never its frames twice. Host memory is the index's recycled memory
+        with `recycle`: the buffers that episode mode reads again and again."""
+        hosts: dict[str, torch.Tensor] = {}
+        lock = threading.Lock()
 
-        def load(i: int) -> None:
+        def host(a: str) -> np.ndarray:
+            with lock:
+                if a not in hosts:
+                    shape, dtype = self.fields[a]
+                    frames = (int(lengths.sum()), *shape)
+                    hosts[a] = self.index.memory.empty(frames, dtype) if self.recycle else torch.empty(frames,
+                                                                                                      dtype=dtype)
+                return hosts[a].numpy()
+
+        def load(job: tuple[str, int]) -> tuple[str, int]:
+            a, i = job
             lo, n = int(self.first[eps[i]]), int(lengths[i])
-            self.index.read(int(eps[i]), a, 0, n, out=view[lo:lo + n])
-        for _ in ordered_map(load, range(len(eps)), workers, 2 * workers):
-            pass
-        return host
+            self.index.read(int(eps[i]), a, 0, n, out=host(a)[lo:lo + n])
+            return job
+
+        store = {}
+        jobs = [(a, i) for a in self.fields for i in range(len(eps))]
+        for a, i in ordered_map(load, jobs, workers, 2 * workers):  # in order: array a is complete at its last
+            if i == len(eps) - 1:
+                with lock:
+                    store[a] = hosts.pop(a).to(self.device)
+        return store
 
     @staticmethod
     def nbytes(index: WindowIndex, episodes: np.ndarray) -> int:
