@@ -226,8 +226,9 @@ class FrameArray:
             self._verified[frame] = True
         context = getattr(_ZSTD, "context", None) or _zstd_context()
         try:
-            if context.stream_reader(chunk[:-4]).readinto(into) != len(into):
-                raise zstandard.ZstdError(f"fewer than the frame's {len(into)} bytes")
+            reader = context.stream_reader(chunk[:-4])
+            if reader.readinto(into) != len(into) or reader.read(1):
+                raise zstandard.ZstdError(f"not the frame's {len(into)} bytes")
         except zstandard.ZstdError as e:
             raise CacheError(f"{self.path}: frame {frame}: cannot be decompressed ({e})") from None
 

@@ -414,4 +414,18 @@ def test_direct_shard_reader_equals_zarr_and_verifies_checksums(raw_suite, tiny_
     chunk.write_bytes(bytes(data))
     with pytest.raises(CacheError, match="frame 0: cannot be decompressed"):
         open_frame_array(targets)[0:1]
+    # and one that decodes to more bytes than a frame holds: refused, not cut to size
+    from numcodecs import zstd
+    big = zstd.compress(bytes(open_frame_array(targets).frame_bytes + 1), 3)
+    big += real_crc(big).to_bytes(4, "little")
+    raw = chunk.read_bytes()
+    body, index = raw[:-(8 * 16 + 4)], np.frombuffer(raw[-(8 * 16 + 4):-4], "<u8").reshape(8, 2).copy()
+    body = body[:offset] + big + body[offset + length:]
+    later = (index[:, 0] > offset) & (index[:, 0] != np.uint64(2**64 - 1))
+    index[later, 0] = (index[later, 0].astype(np.int64) + len(big) - length).astype(np.uint64)
+    index[0, 1] = len(big)
+    chunk.write_bytes(body + index.tobytes() + real_crc(index.tobytes()).to_bytes(4, "little"))
+    with pytest.raises(CacheError, match="frame 0: cannot be decompressed"):
+        open_frame_array(targets)[0:1]
+    np.testing.assert_array_equal(open_frame_array(targets)[1:8], zarr.open_array(targets, mode="r")[1:8])
     assert open_frame_array(out / "text.zarr" / "text_embeds") is None  # not a frame array: Zarr reads it

@@ -129,9 +129,12 @@ def test_batches_are_decoded_on_the_device_into_the_contract(caches, tmp_path):
 
 # ---- training from memory ----------------------------------------------------------------------------
 @pytest.mark.parametrize("pad_start", [False, True])
-def test_preloaded_batches_equal_streamed_ones(caches, pad_start):
+def test_preloaded_batches_equal_streamed_ones(caches, pad_start, monkeypatch):
     index = WindowIndex([open_cache(caches["int8"])], Geometry(pad_start=pad_start))
-    for mode in ("window", "episode"):
+    for mode in ("window", "episode", "episode by index"):
+        if mode == "episode by index":  # episode mode's buffers gathered as on a GPU, here on the CPU
+            mode = "episode"
+            monkeypatch.setattr(EpisodeFrames, "gather", lambda self, windows, pin=False: self.index_gather(windows))
         order = DataOrder(index, mode, batch_size=3, grad_accum=2, seed=5, shuffle_episodes=2)
         store = EpisodeFrames(index, order.episodes, torch.device("cpu"), workers=2)
         assert EpisodeFrames.nbytes(index, order.episodes) == sum(t.numel() * t.element_size()
@@ -140,7 +143,9 @@ def test_preloaded_batches_equal_streamed_ones(caches, pad_start):
             if mode == "window":
                 windows = order.window_stream(1)
             else:  # buffers of 2 episodes, the micro-batches of 3 windows spanning two of them at times
-                windows = np.concatenate([w for _, w in order.episode_groups(1)])
+                groups = order.episode_groups(1)
+                windows = np.concatenate([w for _, w in groups])
+                assert any(n % 3 for n in np.cumsum([len(w) for _, w in groups])[:-1])
             windows = windows[start * 3:order.steps_per_epoch * 6]
             # read window by window from the files: the reference for streaming and preloaded alike
             read = [WindowBatches(index, raw=True).fill(windows[i:i + 3]) for i in range(0, len(windows), 3)]

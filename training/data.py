@@ -146,7 +146,8 @@ class HostMemory:
     eight classes per power of two (at most 1/8 unused), so buffers of episodes of different lengths recycle."""
 
     def __init__(self, keep: int = 16):
-        self.keep, self.free, self.lock = keep, defaultdict(list), threading.Lock()
+        # re-entrant: a garbage collection inside `empty`'s locked section may run `_release` in this thread
+        self.keep, self.free, self.lock = keep, defaultdict(list), threading.RLock()
 
     @staticmethod
     def size_class(nbytes: int) -> int:
@@ -304,16 +305,16 @@ class WindowBatches:
                 repeat_first(slots[r.key], pad)
         return self._assemble(windows, pin, read)
 
-    def take(self, windows: Sequence[int], frames: dict[str, np.ndarray], first: np.ndarray, pin: bool = False
-             ) -> dict[str, torch.Tensor]:
-        """The micro-batch of `windows` copied from arrays holding whole episodes back to back in memory
-        (`training.loader.EpisodeFrames`), episode row ep's frame 0 at `first[ep]`: one slice copy per array and
-        window, numpy's: one thread per loader thread (a gather by index fanned out to torch's thread pool ran
-        several times slower on a loaded CPU)."""
+    def take(self, windows: Sequence[int], frames: dict[str, np.ndarray], base: dict[str, np.ndarray],
+             pin: bool = False) -> dict[str, torch.Tensor]:
+        """The micro-batch of `windows` copied from arrays holding episodes' frames back to back in memory
+        (`training.loader.EpisodeFrames`), frame f of episode row ep of array a at row base[a][ep] + f: one
+        slice copy per array and window, numpy's: one thread per loader thread (a gather by index fanned out to
+        torch's thread pool ran several times slower on a loaded CPU)."""
         def copy(ep: int, u: int, slots: dict[str, np.ndarray]) -> None:
             for r in self.index.reads:
-                lo, hi, pad = self.index.geometry.clamp(u + r.offset, r.count)
-                np.copyto(slots[r.key][pad:], frames[r.array][first[ep] + lo:first[ep] + hi])
+                (lo, hi, pad), row = self.index.geometry.clamp(u + r.offset, r.count), base[r.array][ep]
+                np.copyto(slots[r.key][pad:], frames[r.array][row + lo:row + hi])
                 repeat_first(slots[r.key], pad)
         return self._assemble(windows, pin, copy)
 

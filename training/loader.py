@@ -121,30 +121,37 @@ def _buffered_batches(index: WindowIndex, groups, batch_size: int, workers: int,
 
 
 class EpisodeFrames:
-    """The stored frames of episode rows `episodes` of an index, one tensor per array holding them back to
-    back on `device` (host memory: the CPU), read once; `gather(windows)` forms a micro-batch of windows of
-    those episodes, equal to `WindowBatches(raw=True).fill(windows)`: on the CPU by slice copies into a whole
-    batch (pinned for CUDA), on a GPU by index on the GPU (`index_gather`). The store of `--preload` (every
-    train episode) and episode mode's buffers (`shuffle_episodes` episodes)."""
+    """The stored frames of episode rows `episodes` of an index that their windows read, one tensor per array
+    holding them back to back on `device` (host memory: the CPU), read once; `gather(windows)` forms a
+    micro-batch of windows of those episodes, equal to `WindowBatches(raw=True).fill(windows)`: on the CPU by
+    slice copies into a whole batch (pinned for CUDA), on a GPU by index on the GPU (`index_gather`). The store
+    of `--preload` (every train episode) and episode mode's buffers (`shuffle_episodes` episodes)."""
 
     def __init__(self, index: WindowIndex, episodes: np.ndarray, device: torch.device, workers: int = 0,
                  recycle: bool = False):
         self.index, self.device, self.recycle = index, device, recycle
-        lengths = index.episodes["length"][episodes]
-        self.first = np.zeros(len(index.episodes["length"]), np.int64)  # episode row -> its frame 0 here
-        self.first[episodes] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         self.fields = index.frame_fields()
-        self.store = self._read(episodes, lengths, workers)
+        self.spans = {a: np.stack(v, axis=1) for a, v in _frame_spans(index, episodes).items()}  # (E, 2)
+        # array -> episode row -> the row of its frame 0 in this store (frame f of episode ep: base[ep] + f)
+        self.base = {}
+        for a, (lo, hi) in ((a, span.T) for a, span in self.spans.items()):
+            self.base[a] = np.zeros(len(index.episodes["length"]), np.int64)
+            self.base[a][episodes] = np.concatenate([[0], np.cumsum(hi - lo)[:-1]]) - lo
+        self.store = self._read(episodes, workers)
         self.batches = WindowBatches(index, raw=True)
         self.host = {a: t.numpy() for a, t in self.store.items()} if device.type == "cpu" else None
-        self._text = None
+        # the text embedding of each episode of the store (index_gather's), row ep of the index at text_row[ep]
+        self.text_row = np.zeros(len(index.episodes["length"]), np.int64)
+        self.text_row[episodes] = np.arange(len(episodes))
+        self.text = torch.from_numpy(np.stack([index.text_embeds(int(e)) for e in episodes])).to(device)
 
-    def _read(self, eps: np.ndarray, lengths: np.ndarray, workers: int) -> dict[str, torch.Tensor]:
+    def _read(self, eps: np.ndarray, workers: int) -> dict[str, torch.Tensor]:
         """Every array of episodes `eps`, back to back, on the store's device: one (array, episode) read per job
         in `workers` threads, all arrays in one pool (per-array pools leave threads idle at each array's end).
         An array is moved to the device once its last episode is read, so a device store holds at most the
-        arrays in flight in host memory, never its frames twice. Host memory is the index's recycled memory
-        with `recycle`: the buffers that episode mode reads again and again."""
+        arrays in flight in host memory, never its frames twice. With `recycle` a CPU store takes the index's
+        recycled memory (the buffers that episode mode reads again and again); a device store's host copies
+        are transient and are not kept in that pool."""
         hosts: dict[str, torch.Tensor] = {}
         lock = threading.Lock()
 
@@ -152,15 +159,15 @@ class EpisodeFrames:
             with lock:
                 if a not in hosts:
                     shape, dtype = self.fields[a]
-                    frames = (int(lengths.sum()), *shape)
-                    hosts[a] = self.index.memory.empty(frames, dtype) if self.recycle else torch.empty(frames,
-                                                                                                      dtype=dtype)
+                    frames = (int(np.diff(self.spans[a], axis=1).sum()), *shape)
+                    pooled = self.recycle and self.device.type == "cpu"
+                    hosts[a] = self.index.memory.empty(frames, dtype) if pooled else torch.empty(frames, dtype=dtype)
                 return hosts[a].numpy()
 
         def load(job: tuple[str, int]) -> tuple[str, int]:
             a, i = job
-            lo, n = int(self.first[eps[i]]), int(lengths[i])
-            self.index.read(int(eps[i]), a, 0, n, out=host(a)[lo:lo + n])
+            (lo, hi), row = self.spans[a][i], int(self.base[a][eps[i]])
+            self.index.read(int(eps[i]), a, int(lo), int(hi), out=host(a)[row + lo:row + hi])
             return job
 
         store = {}
@@ -174,37 +181,46 @@ class EpisodeFrames:
     @staticmethod
     def nbytes(index: WindowIndex, episodes: np.ndarray) -> int:
         """Bytes the stored frames of `episodes` take in memory."""
-        return int(index.episodes["length"][episodes].sum()) * sum(index.frame_bytes().values())
+        frame = index.frame_bytes()
+        return sum(frame[a] * int((hi - lo).sum()) for a, (lo, hi) in _frame_spans(index, episodes).items())
 
     def gather(self, windows, pin: bool = False) -> Batch:
         """The micro-batch of window ids `windows`, as stored, on this store's device (pinned when asked and
         on the CPU, so that its copy to the GPU is asynchronous)."""
         if self.host is not None:
-            return self.batches.take(windows, self.host, self.first, pin)
+            return self.batches.take(windows, self.host, self.base, pin)
         return self.index_gather(windows)
 
     def index_gather(self, windows) -> Batch:
         """`gather` by index on the store's device: a few indexing kernels per batch, no copy per window."""
         index, b = self.index, len(windows)
         ep = index.window_episode[windows]
-        first = torch.from_numpy(self.first[ep]).to(self.device)[:, None]
         u = torch.from_numpy(index.window_start[windows]).to(self.device)[:, None]
         batch, targets = {}, [None, None]
         for r in index.reads:
             shape, _ = self.fields[r.array]
+            base = torch.from_numpy(self.base[r.array][ep]).to(self.device)[:, None]
             # frames before a start-padded window's episode are its first frame (Geometry.clamp)
-            rows = (first + (u + r.offset + torch.arange(r.count, device=self.device)).clamp_min(0)).reshape(-1)
+            rows = (base + (u + r.offset + torch.arange(r.count, device=self.device)).clamp_min(0)).reshape(-1)
             x = self.store[r.array].index_select(0, rows).reshape(b, r.count, *shape)
             if r.key in TARGET_HALVES:
                 targets[TARGET_HALVES[r.key]] = x[:, 0]
             else:
                 batch[r.key] = x
         batch[RGB_TARGET] = torch.cat(targets, dim=1)
-        if self._text is None:  # every task's embedding, on the device once
-            text = np.stack([index.text_embeds(e) for e in range(len(self.first))])
-            self._text = torch.from_numpy(text).to(self.device)
-        batch[TEXT_EMBEDS] = self._text[torch.from_numpy(ep).to(self.device)]
+        batch[TEXT_EMBEDS] = self.text[torch.from_numpy(self.text_row[ep]).to(self.device)]
         return batch
+
+
+def _frame_spans(index: WindowIndex, episodes: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Array -> (first, stop) per episode of `episodes`: the frames that the episode's windows read."""
+    first, n = index.geometry.first_start, index.windows_per_episode[episodes]
+    spans = {a: ([], []) for a in index.frame_fields()}
+    for count in n.tolist():
+        for a, (lo, hi) in index.ranges(first, first + count).items():
+            spans[a][0].append(max(0, lo))
+            spans[a][1].append(hi)
+    return {a: (np.array(lo, np.int64), np.array(hi, np.int64)) for a, (lo, hi) in spans.items()}
 
 
 def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, log=print) -> EpisodeFrames | None:
@@ -253,5 +269,4 @@ def bytes_per_window(index: WindowIndex, mode: str) -> float:
     if mode == "window":  # image tokens and targets per window, LOW_DIM arrays once per episode
         per_window = sum(frame[r.array] * r.count for r in index.reads if r.array not in LOW_DIM)
         return per_window + sum(frame[a] for a in LOW_DIM) * index.episodes["length"][eps].sum() / windows
-    return sum(frame[a] * (hi - lo) for ep in eps
-               for a, (lo, hi) in index.ranges(0, int(index.windows_per_episode[ep])).items()) / windows
+    return EpisodeFrames.nbytes(index, eps) / windows
