@@ -6,7 +6,6 @@ from a config: the episode plan and its split across torchrun ranks, checkpoint 
 
 from __future__ import annotations
 
-import json
 import time
 from collections import deque
 from datetime import timedelta
@@ -18,7 +17,7 @@ import torch
 
 from common.distributed import Dist
 from common.errors import ConfigError, UserError
-from common.files import atomic_write_text, sha256_file
+from common.files import atomic_write_json, sha256_file
 from common.records import refuse_other_settings
 from evaluation.agent import Agent
 from evaluation.recording import open_recorders
@@ -162,7 +161,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     _check_out_dir(out, log, settings, config.resume)
     _barrier(world_size)  # every rank has checked the directory before any rank writes to it
     if rank == 0:
-        _write_json(out / "eval_config.json", settings)
+        atomic_write_json(out / "eval_config.json", settings)
     finished = log.finished()
     todo = [e for e in shard(plan, rank, world_size) if e.key not in finished]
 
@@ -192,7 +191,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     if rank != 0:
         return None
     summary = summarize(plan, log.read())
-    _write_json(out / "summary.json", summary)
+    atomic_write_json(out / "summary.json", summary)
     print(format_table(summary))
     return summary
 
@@ -249,11 +248,6 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
 def _barrier(world_size: int) -> None:
     if world_size > 1:
         torch.distributed.barrier()
-
-
-def _write_json(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 class _Progress:

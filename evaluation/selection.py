@@ -19,9 +19,10 @@ from typing import Optional
 
 from common.distributed import Dist
 from common.errors import ConfigError
+from common.files import atomic_write_json
 from common.records import refuse_other_settings
 from evaluation.results import ResultsLog
-from evaluation.runner import EvalConfig, _write_json, evaluate
+from evaluation.runner import EvalConfig, evaluate
 from evaluation.workers import EnvFactory, SimulatorEnv
 from model.io import CHECKPOINTS, CONFIG
 from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK
@@ -95,7 +96,7 @@ def select(config: SelectionConfig, env_factory: EnvFactory = SimulatorEnv) -> d
     _check_out_dir(out, settings, config.resume)
     main = Dist.from_env().main
     if main:
-        _write_json(out / SETTINGS, settings)
+        atomic_write_json(out / SETTINGS, settings)
 
     totals = {c: [0, 0] for c in ranked}  # successes, episodes over the stages played
     alive, stages = ranked, []
@@ -120,7 +121,7 @@ def select(config: SelectionConfig, env_factory: EnvFactory = SimulatorEnv) -> d
               "held_out": {k: held[k] for k in picked}, "held_out_rate": _rate(held),
               "paper_aggregate": _rate({k: picked[k] + held[k] for k in picked})}
     if main:
-        _write_json(out / REPORT, report)
+        atomic_write_json(out / REPORT, report)
         print(format_report(report), flush=True)
     return report
 

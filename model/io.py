@@ -13,7 +13,7 @@ from typing import Any, Optional, Union
 from safetensors.torch import load_file, save_file
 
 from common.errors import UserError
-from common.files import atomic_write
+from common.files import atomic_write, atomic_write_json
 
 from .config import WorldDiTConfig
 from .policy import WorldDiTPolicy
@@ -44,11 +44,6 @@ def resolve_checkpoint(path: Union[str, Path]) -> Path:
                                 f"RUN/{CHECKPOINTS}/{STEP_PREFIX}N")
 
 
-def _write_json(data: dict[str, Any], tmp: Path) -> None:
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-
-
 def save_policy(policy: WorldDiTPolicy, directory: Union[str, Path], extra: Optional[dict[str, Any]] = None) -> None:
     """Writes the checkpoint; `extra` (JSON-able, e.g. step, epoch, cache manifest info) goes into config.json."""
     directory = Path(directory)
@@ -57,7 +52,7 @@ def save_policy(policy: WorldDiTPolicy, directory: Union[str, Path], extra: Opti
             **(extra or {})}
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     atomic_write(directory / WEIGHTS, lambda tmp: save_file(tensors, str(tmp), metadata={"format": FORMAT}))
-    atomic_write(directory / CONFIG, lambda tmp: _write_json(meta, tmp))
+    atomic_write_json(directory / CONFIG, meta)
 
 
 def load_policy(directory: Union[str, Path], device: str = "cpu") -> tuple[WorldDiTPolicy, dict[str, Any]]:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import json
 import math
 import time
 from dataclasses import replace
@@ -24,6 +23,7 @@ from cache_schemas import SCHEMA_VERSION, v1
 from common.devices import resolve_device
 from common.distributed import Dist
 from common.errors import ConfigError
+from common.files import atomic_write_json
 from common.interrupt import DeferredInterrupt
 from common.progress import progress
 from model.batch import RGB_TARGET
@@ -303,7 +303,7 @@ class Trainer:
         """Rank 0: the run folder with its config, the metrics log (trimmed to the step resumed from), the plan."""
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
-        (cfg.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        atomic_write_json(cfg.out / "train_config.json", cfg.to_dict())
         print(self.plan(), flush=True)
         if not len(self.index.windows("val")):
             print("[train] the caches' val split has no windows: no validation loss will be logged (build the "
