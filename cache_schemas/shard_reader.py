@@ -224,9 +224,8 @@ class FrameArray:
             if not _crc_ok(chunk[:-4], int.from_bytes(chunk[-4:], "little")):
                 raise CacheError(f"{self.path}: frame {frame}: crc32c mismatch (corrupt data)")
             self._verified[frame] = True
-        context = getattr(_ZSTD, "context", None) or _zstd_context()
         try:
-            reader = context.stream_reader(chunk[:-4])
+            reader = _zstd_context().stream_reader(chunk[:-4])
             if reader.readinto(into) != len(into) or reader.read(1):
                 raise zstandard.ZstdError(f"not the frame's {len(into)} bytes")
         except zstandard.ZstdError as e:
@@ -239,8 +238,11 @@ class FrameArray:
 
 
 def _zstd_context() -> zstandard.ZstdDecompressor:
-    _ZSTD.context = zstandard.ZstdDecompressor()
-    return _ZSTD.context
+    """This thread's decompression context (`_ZSTD`), made on its first use."""
+    context = getattr(_ZSTD, "context", None)
+    if context is None:
+        context = _ZSTD.context = zstandard.ZstdDecompressor()
+    return context
 
 
 def open_frame_array(path: Path) -> FrameArray | None:

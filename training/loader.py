@@ -54,21 +54,17 @@ def micro_batches(order: DataOrder, epoch: int, start: int, workers: int = 0, pi
     from `preload` when given, else read from the caches; episode mode's buffers on `device`, the CPU if
     None)."""
     first = start * order.batch_size
-    if order.mode == "window":
-        stream = order.window_stream(epoch)[first:]
+    if order.mode == "episode":
+        groups = _episode_groups_from(order, epoch, first)
         if preload is None:
-            fill = partial(WindowBatches(order.index, raw=True).fill, pin=pin)
-        else:
-            fill = partial(preload.gather, pin=pin)
-        yield from ordered_map(fill, _chunks(stream, order.batch_size), workers, 2 * workers)
-        return
-    groups = _episode_groups_from(order, epoch, first)
-    if preload is not None:
+            yield from _buffered_batches(order.index, groups, order.batch_size, workers, pin,
+                                         device or torch.device("cpu"))
+            return
         stream = np.concatenate([windows for _, windows in groups]) if groups else np.zeros(0, np.int64)
-        yield from ordered_map(partial(preload.gather, pin=pin), _chunks(stream, order.batch_size), workers,
-                               2 * workers)
-        return
-    yield from _buffered_batches(order.index, groups, order.batch_size, workers, pin, device or torch.device("cpu"))
+    else:
+        stream = order.window_stream(epoch)[first:]
+    fill = WindowBatches(order.index, raw=True).fill if preload is None else preload.gather
+    yield from ordered_map(partial(fill, pin=pin), _chunks(stream, order.batch_size), workers, 2 * workers)
 
 
 def _episode_groups_from(order: DataOrder, epoch: int, first: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -94,19 +90,20 @@ def _buffered_batches(index: WindowIndex, groups, batch_size: int, workers: int,
 
     def jobs() -> Iterator[list[tuple[Future, np.ndarray]]]:
         buffers = [reader.submit(load, groups[0][0])] if groups else []
-        pending: list[tuple[Future, np.ndarray]] = []  # pieces of the next micro-batch
+        pending: list[tuple[Future, np.ndarray]] = []  # pieces of the next micro-batch, `filled` windows
+        filled = 0
         for g, (_, windows) in enumerate(groups):
             if g + 1 < len(groups):  # one buffer ahead
                 buffers.append(reader.submit(load, groups[g + 1][0]))
             buffer, buffers[g] = buffers[g], None  # held by the jobs that use it, and freed after them
             taken = 0
             while taken < len(windows):
-                need = batch_size - sum(len(w) for _, w in pending)
-                pending.append((buffer, windows[taken:taken + need]))
-                taken += need
-                if sum(len(w) for _, w in pending) == batch_size:
+                piece = windows[taken:taken + batch_size - filled]
+                pending.append((buffer, piece))
+                taken, filled = taken + len(piece), filled + len(piece)
+                if filled == batch_size:
                     yield pending
-                    pending = []
+                    pending, filled = [], 0
         if pending:
             yield pending
 
@@ -129,15 +126,15 @@ class EpisodeFrames:
 
     def __init__(self, index: WindowIndex, episodes: np.ndarray, device: torch.device, workers: int = 0,
                  recycle: bool = False):
-        self.index, self.device, self.recycle = index, device, recycle
+        self.index, self.device = index, device
         self.fields = index.frame_fields()
-        self.spans = {a: np.stack(v, axis=1) for a, v in _frame_spans(index, episodes).items()}  # (E, 2)
+        self.spans = _frame_spans(index, episodes)
         # array -> episode row -> the row of its frame 0 in this store (frame f of episode ep: base[ep] + f)
         self.base = {}
-        for a, (lo, hi) in ((a, span.T) for a, span in self.spans.items()):
+        for a, (lo, hi) in self.spans.items():
             self.base[a] = np.zeros(len(index.episodes["length"]), np.int64)
             self.base[a][episodes] = np.concatenate([[0], np.cumsum(hi - lo)[:-1]]) - lo
-        self.store = self._read(episodes, workers)
+        self.store = self._read(episodes, workers, recycle)
         self.batches = WindowBatches(index, raw=True)
         self.host = {a: t.numpy() for a, t in self.store.items()} if device.type == "cpu" else None
         # the text embedding of each episode of the store (index_gather's), row ep of the index at text_row[ep]
@@ -145,7 +142,7 @@ class EpisodeFrames:
         self.text_row[episodes] = np.arange(len(episodes))
         self.text = torch.from_numpy(np.stack([index.text_embeds(int(e)) for e in episodes])).to(device)
 
-    def _read(self, eps: np.ndarray, workers: int) -> dict[str, torch.Tensor]:
+    def _read(self, eps: np.ndarray, workers: int, recycle: bool) -> dict[str, torch.Tensor]:
         """Every array of episodes `eps`, back to back, on the store's device: one (array, episode) read per job
         in `workers` threads, all arrays in one pool (per-array pools leave threads idle at each array's end).
         An array is moved to the device once its last episode is read, so a device store holds at most the
@@ -159,15 +156,17 @@ class EpisodeFrames:
             with lock:
                 if a not in hosts:
                     shape, dtype = self.fields[a]
-                    frames = (int(np.diff(self.spans[a], axis=1).sum()), *shape)
-                    pooled = self.recycle and self.device.type == "cpu"
+                    lo, hi = self.spans[a]
+                    frames = (int((hi - lo).sum()), *shape)
+                    pooled = recycle and self.device.type == "cpu"
                     hosts[a] = self.index.memory.empty(frames, dtype) if pooled else torch.empty(frames, dtype=dtype)
                 return hosts[a].numpy()
 
         def load(job: tuple[str, int]) -> tuple[str, int]:
             a, i = job
-            (lo, hi), row = self.spans[a][i], int(self.base[a][eps[i]])
-            self.index.read(int(eps[i]), a, int(lo), int(hi), out=host(a)[row + lo:row + hi])
+            lo, hi = (int(x[i]) for x in self.spans[a])
+            row = int(self.base[a][eps[i]])
+            self.index.read(int(eps[i]), a, lo, hi, out=host(a)[row + lo:row + hi])
             return job
 
         store = {}
@@ -215,12 +214,8 @@ class EpisodeFrames:
 def _frame_spans(index: WindowIndex, episodes: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Array -> (first, stop) per episode of `episodes`: the frames that the episode's windows read."""
     first, n = index.geometry.first_start, index.windows_per_episode[episodes]
-    spans = {a: ([], []) for a in index.frame_fields()}
-    for count in n.tolist():
-        for a, (lo, hi) in index.ranges(first, first + count).items():
-            spans[a][0].append(max(0, lo))
-            spans[a][1].append(hi)
-    return {a: (np.array(lo, np.int64), np.array(hi, np.int64)) for a, (lo, hi) in spans.items()}
+    return {a: (np.full(len(n), max(0, lo), np.int64), np.asarray(hi, np.int64))
+            for a, (lo, hi) in index.ranges(first, first + n).items()}
 
 
 def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, log=print) -> EpisodeFrames | None:
