@@ -302,6 +302,9 @@ def train(
     compile: bool = typer.Option(False, "--compile", help="torch.compile the network."),
     shuffle: Optional[str] = typer.Option(None, callback=_choice(("window", "episode")),
                                           help="window (global permutation) | episode (episode buffer)."),
+    shuffle_episodes: Optional[int] = typer.Option(
+        None, help="Episodes per buffer in episode mode (default: the preset's); a GPU holds up to three "
+                   "buffers at a time."),
     workers: Optional[int] = typer.Option(None, help="Loader threads per rank (reading and cutting batches)."),
     preload: Optional[str] = typer.Option(
         None, callback=_choice(_defined("training.config", "PRELOAD_MODES")),
@@ -336,7 +339,8 @@ def train(
     cfg = TrainConfig.preset(
         preset, caches=cache, out=out, init=init, stats=stats, resume=resume or None, epochs=epochs,
         max_steps=max_steps, batch_size=batch_size, global_batch=global_batch, grad_accum=grad_accum, lr=lr,
-        bf16=bf16, ema_decay=ema_decay, compile=compile or None, shuffle=shuffle, workers=workers, preload=preload,
+        bf16=bf16, ema_decay=ema_decay, compile=compile or None, shuffle=shuffle, shuffle_episodes=shuffle_episodes,
+        workers=workers, preload=preload,
         val_every=val_every, save_every=save_every, keep=keep, log_every=log_every, device=device, seed=seed,
         context_steps=context_steps, horizon=horizon, pad_start=pad_start, state_noise=state_noise,
         rgb_patches=rgb_patches, loss_reduction=loss_reduction)

@@ -34,10 +34,12 @@ from pipeline.preprocess import preprocess_frames, rgb_targets
 from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders
 from training import TrainConfig, Trainer
+from training.data import WindowIndex, open_caches
 from training.loader import EpisodeFrames, bytes_per_window, micro_batches
 from training.order import DataOrder
 
 BENCH_VIT = "vit_embed768_patch16_224"
+MODES = ("window", "episode")
 generate_default_cfgs({BENCH_VIT: {"num_classes": 0, "input_size": (3, 224, 224)}})
 
 
@@ -118,39 +120,29 @@ def flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def loader_rate(index, mode: str, batch_size: int, workers: int) -> tuple[float, float, float, float, float]:
-    """(windows/s of epoch 0, windows/s of epoch 1, bytes/window, preloaded windows/s, preload seconds) of one
-    mode's micro-batches, nothing else done. Epoch 0 also verifies every frame's checksum and warms the
-    recycled batch memory up, as any run's first epoch does; epoch 1 is the steady state of the epochs after
-    it. Preloaded (`EpisodeFrames` of the train split): the same epoch-1 batches gathered from host memory."""
-    order = DataOrder(index, mode, batch_size=batch_size, grad_accum=1, seed=0, shuffle_episodes=4)
-
-    def rate(epoch: int, preload=None) -> float:
-        start, n = time.perf_counter(), 0
-        for batch in micro_batches(order, epoch, 0, workers, preload=preload):
-            n += len(batch["actions"])
-        return n / (time.perf_counter() - start)
-    rates = [rate(0), rate(1)]
-    start = time.perf_counter()
-    store = EpisodeFrames(order.index, order.episodes, torch.device("cpu"), workers)
-    load_s = time.perf_counter() - start
-    return rates[0], rates[1], bytes_per_window(index, mode), rate(1, store), load_s
+def windows_per_s(order: DataOrder, epoch: int, workers: int, preload=None) -> float:
+    """Windows/s of one epoch's micro-batches of `order`, nothing else done."""
+    start, n = time.perf_counter(), 0
+    for batch in micro_batches(order, epoch, 0, workers, preload=preload):
+        n += len(batch["actions"])
+    return n / (time.perf_counter() - start)
 
 
-def buffer_read_rate(index, workers: int) -> float:
+def buffer_read_rate(order: DataOrder, workers: int) -> float:
     """Windows/s of reading episode mode's epoch-1 buffers alone, one after another (`EpisodeFrames`): the
     host's whole share of episode mode on a GPU, where the windows are gathered on the device."""
-    order = DataOrder(index, "episode", batch_size=1, grad_accum=1, seed=0, shuffle_episodes=4)
     groups = order.episode_groups(1)
     start = time.perf_counter()
     for eps, _ in groups:
-        EpisodeFrames(index, eps, torch.device("cpu"), workers, recycle=True)
+        EpisodeFrames(order.index, eps, torch.device("cpu"), workers, recycle=True)
     return sum(len(w) for _, w in groups) / (time.perf_counter() - start)
 
 
 def raw_read_rate(cache_dir: Path, readers: int, repeats: int = 3) -> float:
-    """Bytes/s of plainly reading the shard files (page cache warm, as for the loader) with `readers` threads
-    in parallel, one per loader worker, so that the loader is compared with reading at its own parallelism."""
+    """Bytes/s of plainly reading every shard file `repeats` times (page cache warm, as for the loader) with `readers`
+    threads in parallel, one per loader worker, so that the loader is compared with reading at its own
+    parallelism. Each thread reads into one reused buffer, which stays in the CPU's cache where the loader's
+    batches do not: an optimistic baseline."""
     files = [p for p in (cache_dir / "shards").rglob("*") if p.is_file() and p.name != "zarr.json"] * repeats
     size = max(p.stat().st_size for p in files)
 
@@ -197,22 +189,43 @@ def training_rates(trainer: Trainer, raw: Path, args) -> dict:
 
 
 def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
-    """Loader-only windows/s of both modes against the raw read of the shard files at the same parallelism."""
-    raw_bps = raw_read_rate(cache_dir, args.workers)
-    out = {"raw_read_mb_per_s": round(raw_bps / 1e6, 1), "loader_workers": args.workers,
-           "loader_batch_size": args.loader_batch_size}
-    for mode in ("window", "episode"):
-        first, wps, bpw, pre, load_s = loader_rate(trainer.index, mode, args.loader_batch_size, args.workers)
-        out |= {f"{mode}_windows_per_s": round(wps, 1), f"{mode}_bytes_per_window": int(bpw),
-                f"{mode}_preloaded_windows_per_s": round(pre, 1),
-                f"{mode}_preloaded_over_streaming": round(pre / wps, 2),
-                f"{mode}_preload_seconds": round(load_s, 2),
-                f"{mode}_mb_per_s": round(wps * bpw / 1e6, 1), f"{mode}_of_raw_read": round(wps * bpw / raw_bps, 3),
-                f"{mode}_first_epoch_windows_per_s": round(first, 1),
-                f"{mode}_first_epoch_of_raw_read": round(first * bpw / raw_bps, 3)}
-    reads = buffer_read_rate(trainer.index, args.workers)
-    out |= {"episode_buffer_reads_windows_per_s": round(reads, 1),
-            "episode_buffer_reads_of_raw_read": round(reads * out["episode_bytes_per_window"] / raw_bps, 3)}
+    """Loader-only windows/s of both modes against the raw read of the shard files at the same parallelism.
+    Each mode's first epoch runs on a fresh reader of the cache (so it verifies every checksum); then `rounds`
+    rounds of the raw read, both modes' epoch 1 and episode mode's buffer reads, interleaved so that a
+    shared machine's load shifts hit all alike; each share of raw is the median of its per-round ratios."""
+    geometry, b, w = trainer.index.geometry, args.loader_batch_size, args.workers
+    orders = {m: DataOrder(WindowIndex(open_caches([cache_dir]), geometry), m, batch_size=b, grad_accum=1,
+                           seed=0, shuffle_episodes=4) for m in MODES}
+    first = {m: windows_per_s(orders[m], 0, w) for m in MODES}  # checksums, recycled memory warmed up
+    runs: dict[str, list[float]] = {k: [] for k in ("raw", *MODES, "buffers")}
+    for _ in range(args.rounds):
+        runs["raw"].append(raw_read_rate(cache_dir, w))
+        for m in MODES:
+            runs[m].append(windows_per_s(orders[m], 1, w))
+        runs["buffers"].append(buffer_read_rate(orders["episode"], w))
+    raw = np.array(runs["raw"])
+    bpw = {m: bytes_per_window(trainer.index, m) for m in MODES}
+    out = {"raw_read_mb_per_s": round(float(np.median(raw)) / 1e6, 1),
+           "raw_read_mb_per_s_range": [round(float(raw.min()) / 1e6), round(float(raw.max()) / 1e6)],
+           "loader_workers": w, "loader_batch_size": b, "rounds": args.rounds}
+    for m in MODES:
+        wps = float(np.median(runs[m]))
+        start = time.perf_counter()
+        store = EpisodeFrames(orders[m].index, orders[m].episodes, torch.device("cpu"), w)
+        load_s = time.perf_counter() - start
+        pre = windows_per_s(orders[m], 1, w, store)
+        shares = np.array(runs[m]) * bpw[m] / raw
+        out |= {f"{m}_windows_per_s": round(wps, 1), f"{m}_bytes_per_window": int(bpw[m]),
+                f"{m}_preloaded_windows_per_s": round(pre, 1), f"{m}_preloaded_over_streaming": round(pre / wps, 2),
+                f"{m}_preload_seconds": round(load_s, 2), f"{m}_mb_per_s": round(wps * bpw[m] / 1e6, 1),
+                f"{m}_of_raw_read": round(float(np.median(shares)), 3),
+                f"{m}_of_raw_read_range": [round(float(shares.min()), 3), round(float(shares.max()), 3)],
+                f"{m}_first_epoch_windows_per_s": round(first[m], 1),
+                f"{m}_first_epoch_of_raw_read": round(first[m] * bpw[m] / float(np.median(raw)), 3)}
+    shares = np.array(runs["buffers"]) * bpw["episode"] / raw
+    out |= {"episode_buffer_reads_windows_per_s": round(float(np.median(runs["buffers"])), 1),
+            "episode_buffer_reads_of_raw_read": round(float(np.median(shares)), 3),
+            "episode_buffer_reads_of_raw_read_range": [round(float(shares.min()), 3), round(float(shares.max()), 3)]}
     return out
 
 
@@ -224,6 +237,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--length", type=int, default=60)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the loader measurements")
     p.add_argument("--device", default="auto")
     p.add_argument("--part", choices=("all", "training", "loader"), default="all")
     p.add_argument("--gpu-tflops", type=float, default=989.0, help="a GPU's dense bf16 peak (H100 SXM: 989)")
@@ -256,18 +270,23 @@ def main() -> None:
                  ("speedup (measured)", f"{r['speedup']:10.3f} x"),
                  ("speedup (FLOP counts)", f"{r['flop_speedup']:10.3f} x")]
     if "raw_read_mb_per_s" in r:
-        rows += [(f"raw shard read, {args.workers} readers", f"{r['raw_read_mb_per_s']:10.1f} MB/s")]
+        lo, hi = r["raw_read_mb_per_s_range"]
+        rows += [(f"raw shard read, {args.workers} readers", f"{r['raw_read_mb_per_s']:10.1f} MB/s (median of "
+                  f"{r['rounds']} rounds, {lo}..{hi})")]
         for m in ("window", "episode"):
             rows += [(f"loader, {m} mode", f"{r[f'{m}_windows_per_s']:10.1f} windows/s  "
                       f"{r[f'{m}_bytes_per_window'] / 1e6:6.3f} MB/window  {r[f'{m}_mb_per_s']:8.1f} MB/s = "
-                      f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%)"),
+                      f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%; rounds "
+                      f"{r[f'{m}_of_raw_read_range'][0]:.0%}..{r[f'{m}_of_raw_read_range'][1]:.0%})"),
                      ("  first epoch (checksums)", f"{r[f'{m}_first_epoch_windows_per_s']:10.1f} windows/s  "
                       f"= {r[f'{m}_first_epoch_of_raw_read']:6.1%} of raw"),
                      ("  preloaded (host)", f"{r[f'{m}_preloaded_windows_per_s']:10.1f} windows/s  "
                       f"= {r[f'{m}_preloaded_over_streaming']:.2f}x streaming "
                       f"(loaded in {r[f'{m}_preload_seconds']} s)")]
         rows += [("  buffer reads alone", f"{r['episode_buffer_reads_windows_per_s']:10.1f} windows/s  "
-                  f"= {r['episode_buffer_reads_of_raw_read']:6.1%} of raw (the host's share on a GPU)")]
+                  f"= {r['episode_buffer_reads_of_raw_read']:6.1%} of raw (the host's share on a GPU; rounds "
+                  f"{r['episode_buffer_reads_of_raw_read_range'][0]:.0%}.."
+                  f"{r['episode_buffer_reads_of_raw_read_range'][1]:.0%})")]
         need = r.get("paper_windows_per_s_per_gpu")
         if need:
             rows += [("paper step consumes", f"{need:10.1f} windows/s per GPU at {args.mfu:.0%} of "

@@ -22,7 +22,7 @@ from common.records import describe_differences
 from pipeline import encoders as enc
 from pipeline.plan import EpisodePlan, plan_cache
 from pipeline.preprocess import preprocessing_constants
-from pipeline.shard_writer import shard_is_complete
+from pipeline.shard_writer import full_disk_resumable, shard_is_complete
 from pipeline.sources import source_of
 from pipeline.windows import window_constants, window_starts
 
@@ -123,7 +123,8 @@ def build_cache(cfg: CacheConfig) -> Path:
     record = _build_record(cfg, source, image.identity, text.identity, str(dtype).removeprefix("torch."))
     _check_disk(out, record, episodes, cfg.force, log=rank == 0)
     if rank == 0:
-        _claim(out, record, cfg.overwrite)
+        with full_disk_resumable(out, "writing the build record"):
+            _claim(out, record, cfg.overwrite)
     _barrier()
     _claim(out, record, overwrite=False)  # every rank checks what rank 0 wrote
     if cfg.repair and rank == 0:
@@ -150,7 +151,8 @@ def build_cache(cfg: CacheConfig) -> Path:
     run_shards(cfg, out, source, {s: shards[s] for s in mine}, image, record, show_progress=rank == 0)
     _barrier()
     if rank == 0:
-        _finalize(cfg, out, tasks, episodes, text, record)
+        with full_disk_resumable(out, "writing the tables and the manifest"):
+            _finalize(cfg, out, tasks, episodes, text, record)
     return out
 
 

@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -40,6 +41,19 @@ LOW_DIM = {"state/ee": "ee_states", "state/gripper": "gripper_states", "state/jo
 
 class DiskFullError(UserError, RuntimeError):
     """The cache's disk filled up during a build."""
+
+
+@contextmanager
+def full_disk_resumable(root: Path, what: str):
+    """An ENOSPC inside ends in `DiskFullError` naming `what`: every write of a build is atomic (a shard under
+    a temporary name, each file by rename), so what is complete stays and the same command resumes."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        raise DiskFullError(f"{root}: the disk is full ({what}); complete shards are kept: free space and run "
+                            f"the same command again to resume") from None
 
 
 def shard_is_complete(path: Path) -> bool:
@@ -118,13 +132,11 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], source: Sou
     tmp = shards_dir / f".{final.name}.tmp-{os.getpid()}"
     token_dtype = json.loads((Path(root) / v1.BUILD_CONFIG).read_text())["options"]["token_dtype"]
     try:
-        _write(tmp, episodes, source, encoder, batch_size, v2.dims(dims), token_dtype, on_frames, prep_threads)
-    except OSError as e:
-        if e.errno != errno.ENOSPC:
-            raise
+        with full_disk_resumable(root, f"writing shard {final.name}"):
+            _write(tmp, episodes, source, encoder, batch_size, v2.dims(dims), token_dtype, on_frames, prep_threads)
+    except DiskFullError:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise DiskFullError(f"{root}: the disk is full (writing shard {final.name}); complete shards are kept: "
-                            f"free space and run the same command again to resume") from None
+        raise
     if final.exists():
         shutil.rmtree(final)
     os.rename(tmp, final)

@@ -5,6 +5,7 @@ docs/DESIGN.md reference, the trainer's device-side decoding, preloaded == strea
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 import subprocess
@@ -21,6 +22,7 @@ from typer.testing import CliRunner
 
 from cache_schemas import CacheError, open_cache, v2
 from cli import app
+from common.errors import UserError
 from pipeline.build import CacheConfig, DiskSpaceError, build_cache
 from pipeline.encoders import load_image_encoder
 from pipeline.libero_hdf5 import LiberoFile
@@ -184,6 +186,17 @@ def test_preload_auto_says_what_it_chose(caches, tmp_path, capsys):
         TrainConfig.preset("tiny", preload="disk")
 
 
+def test_a_preload_that_does_not_fit_host_memory_is_refused_or_not_chosen(caches, tmp_path, capsys, monkeypatch):
+    import training.loader
+
+    monkeypatch.setattr(training.loader, "host_available", lambda: 1 << 20)  # 1 MB: less than the tiny split
+    cfg = dict(caches=[caches["float16"]], out=tmp_path / "r", device="cpu")
+    with pytest.raises(UserError, match=r"--preload host: the train split takes .* GB .*--preload none"):
+        Trainer(TrainConfig.preset("tiny", preload="host", **cfg)).preload
+    trainer = Trainer(TrainConfig.preset("tiny", preload="auto", **cfg))
+    assert trainer.preload is None and "preload auto: none" in capsys.readouterr().out
+
+
 # ---- the disk ------------------------------------------------------------------------------------------
 def test_too_little_free_space_is_refused_before_anything_is_written(raw_suite, tiny_encoders, tmp_path,
                                                                       monkeypatch, capsys):
@@ -230,6 +243,28 @@ def test_a_full_disk_mid_build_leaves_no_valid_shard_and_the_same_command_resume
     assert tree_bytes(out) == tree_bytes(caches["float16"])
 
 
+def test_a_full_disk_while_writing_the_manifest_ends_in_one_error_and_the_same_command_finishes(
+        caches, raw_suite, tiny_encoders, tmp_path, monkeypatch):
+    import pipeline.build as build
+
+    original = build.atomic_write_text
+
+    def write(path, text):
+        if Path(path).name == "manifest.json":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return original(path, text)
+
+    monkeypatch.setattr(build, "atomic_write_text", write)
+    out = tmp_path / "full"
+    with pytest.raises(DiskFullError, match="disk is full .writing the tables and the manifest.*run the same command"):
+        build_cache(config(raw_suite, out, tiny_encoders))
+    with pytest.raises(CacheError, match="did not finish"):
+        open_cache(out)
+    monkeypatch.setattr(build, "atomic_write_text", original)  # space freed
+    build_cache(config(raw_suite, out, tiny_encoders))
+    assert tree_bytes(out) == tree_bytes(caches["float16"])
+
+
 def test_inspect_prints_bytes_per_frame_per_array(caches):
     result = CliRunner().invoke(app, ["inspect", str(caches["int8"])])
     assert result.exit_code == 0, result.output
@@ -248,9 +283,12 @@ def test_the_commands_take_the_format_and_preload_options(raw_suite, tiny_encode
     assert result.exit_code == 0, result.output
     assert "projected size" in result.output and open_cache(out).token_dtype == "int8"
     result = CliRunner().invoke(app, ["train", "--cache", str(out), "--out", str(tmp_path / "run"), "--preset", "tiny",
-                                      "--device", "cpu", "--max-steps", "2", "--preload", "host"])
+                                      "--device", "cpu", "--max-steps", "2", "--preload", "host",
+                                      "--shuffle", "episode", "--shuffle-episodes", "2"])
     assert result.exit_code == 0, result.output
     assert "preload host: train split" in result.output
+    recorded = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert (recorded["shuffle"], recorded["shuffle_episodes"]) == ("episode", 2)
     result = CliRunner().invoke(app, cache_args(raw_suite, tmp_path / "d", tiny_encoders, "--token-dtype", "int4"))
     assert result.exit_code != 0 and "'int4' is not one of float16, int8" in result.output
 

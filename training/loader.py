@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from common.distributed import Dist
+from common.errors import UserError
 from common.threads import ordered_map
 from model.batch import RGB_TARGET, TEXT_EMBEDS
 from training.data import LOW_DIM, TARGET_HALVES, WindowBatches, WindowIndex
@@ -218,30 +219,52 @@ def _frame_spans(index: WindowIndex, episodes: np.ndarray) -> dict[str, tuple[np
             for a, (lo, hi) in index.ranges(first, first + n).items()}
 
 
+def host_available() -> int:
+    """Bytes of host memory a new allocation can take: the kernel's MemAvailable (free pages plus the page
+    cache it can drop: a node that has just built or read the cache holds it there), else the free pages."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
 def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, log=print) -> EpisodeFrames | None:
     """The `--preload` store for `mode` (none, host, device, or auto: device where the split fits
     AUTO_DEVICE_SHARE of the GPU's free memory, else host where one copy per rank on this host (torchrun's
     LOCAL_WORLD_SIZE) fits AUTO_HOST_SHARE of its available memory, else none), or None for none. Says what
-    it chose and its size."""
+    it chose and its size; an explicit host or device that cannot hold the split is refused in one line."""
     need = EpisodeFrames.nbytes(order.index, order.episodes)
     local_world = Dist.from_env().local_world
+    host_free = host_available()
+    gpu_free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else None
     if mode == "auto":
-        host_free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-        if device.type == "cuda" and need < AUTO_DEVICE_SHARE * torch.cuda.mem_get_info(device)[0]:
+        if gpu_free is not None and need < AUTO_DEVICE_SHARE * gpu_free:
             mode = "device"
         elif need * local_world < AUTO_HOST_SHARE * host_free:
             mode = "host"
         else:
             mode = "none"
         log(f"[train] preload auto: {mode} (train split {need / 1e9:.2f} GB as stored, x{local_world} ranks "
-            f"on this host; {host_free / 1e9:.1f} GB host memory available)")
+            f"on this host; {host_free / 1e9:.1f} GB host memory available"
+            f"{f', {gpu_free / 1e9:.1f} GB free on the GPU' if gpu_free is not None else ''})")
     if mode == "none":
         return None
+    on_gpu = mode == "device" and gpu_free is not None
+    if on_gpu and need > gpu_free:
+        raise UserError(f"--preload device: the train split takes {need / 1e9:.2f} GB as stored and the GPU has "
+                        f"{gpu_free / 1e9:.2f} GB free; use --preload host or none")
+    if not on_gpu and need * local_world > host_free:
+        raise UserError(f"--preload {mode}: the train split takes {need / 1e9:.2f} GB as stored, x{local_world} "
+                        f"ranks on this host, and {host_free / 1e9:.2f} GB of host memory is available; use "
+                        f"--preload none (streaming)")
     start = time.perf_counter()
-    store = EpisodeFrames(order.index, order.episodes, device if mode == "device" else torch.device("cpu"), workers)
-    log(f"[train] preload {mode}: train split {need / 1e9:.2f} GB read into "
-        f"{'device' if mode == 'device' else 'host'} memory in {time.perf_counter() - start:.1f} s "
-        f"(every rank holds its own copy)")
+    store = EpisodeFrames(order.index, order.episodes, device if on_gpu else torch.device("cpu"), workers)
+    log(f"[train] preload {mode}: train split {need / 1e9:.2f} GB read into {'GPU' if on_gpu else 'host'} "
+        f"memory in {time.perf_counter() - start:.1f} s (every rank holds its own copy)")
     return store
 
 
