@@ -26,6 +26,11 @@ def raw_suite(tmp_path_factory) -> Path:
     return make_raw_suite(tmp_path_factory.mktemp("raw"), [[12, 14, 10, 11, 12, 13, 12, 10, 11, 15, 12, 10], [13, 12]])
 
 
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under `root` (relative POSIX path -> bytes): two builds compared byte for byte."""
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
 def cache_args(raw: Path, out: Path, enc: dict, *extra: str) -> list[str]:
     return ["cache", str(raw), "--suite", "custom", "--out", str(out), "--image-encoder",
             "vit_micro_patch16_224", "--image-weights", str(enc["image"]), "--text-encoder", str(enc["text"]),

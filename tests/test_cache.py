@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from cache_schemas import CacheError, open_cache
 from cache_schemas import v1, v2
 from cli import app
-from conftest import cache_args
+from conftest import cache_args, tree_bytes
 from pipeline.synthetic import make_raw_suite, synthetic_demo, write_task
 from pipeline.encoders import load_image_encoder
 from pipeline.libero_hdf5 import LiberoFile
@@ -46,10 +46,6 @@ def error_line(result) -> str:
     last = result.output.strip().splitlines()[-1]
     assert last.startswith("worlddit: error: ") and "Traceback" not in result.output, result.output
     return last
-
-
-def tree_bytes(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_demos_in_numeric_order_and_tables(built, raw_suite):

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import cache_args
+from conftest import cache_args, tree_bytes
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
@@ -46,10 +46,6 @@ def caches(raw_suite, tiny_encoders, tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("v2")
     return {dtype: build_cache(config(raw_suite, root / dtype, tiny_encoders, token_dtype=dtype))
             for dtype in v2.TOKEN_DTYPES}
-
-
-def tree_bytes(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def rel_rms(x: np.ndarray, ref: np.ndarray) -> float:
@@ -272,8 +268,10 @@ def test_inspect_prints_bytes_per_frame_per_array(caches):
     assert rows["image_tokens/primary"][1:] == ["int8"] and rows["rgb_target/wrist"][1:] == ["uint8,", "zstd"]
     tokens = float(rows["image_tokens/primary"][0].replace(",", ""))
     assert 197 * 64 < tokens < 1.1 * 197 * 64  # int8, one byte a value, plus chunk checksums and the index
-    total = sum(float(v[0].replace(",", "")) for k, v in rows.items() if k != "total")
-    assert float(rows["total"][2].replace(",", "")) == pytest.approx(total, abs=len(rows))
+    on_disk = sum(p.stat().st_size for p in (caches["int8"] / "shards").rglob("*") if p.is_file())
+    frames = open_cache(caches["int8"]).manifest["counts"]["frames"]
+    total = float(rows["total"][2].replace(",", ""))  # the frame arrays: all of the shards but their metadata
+    assert 0.97 * on_disk / frames < total < on_disk / frames
 
 
 def test_the_commands_take_the_format_and_preload_options(raw_suite, tiny_encoders, tmp_path):
