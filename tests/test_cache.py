@@ -158,6 +158,10 @@ def test_reader_refuses_other_version_and_missing_files(built, tmp_path):
     (copy / v1.MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(CacheError, match="schema version 1, this code reads version 2; rebuild the cache"):
         open_cache(copy)
+    result = runner.invoke(app, ["train", "--cache", str(copy), "--out", str(tmp_path / "run"), "--preset", "tiny",
+                                 "--device", "cpu", "--dry-run"])
+    (line,) = result.output.strip().splitlines()  # one line, no traceback
+    assert result.exit_code != 0 and line.startswith("worlddit: error:") and "rebuild the cache" in line
     manifest["schema_version"] = 2
     (copy / v1.MANIFEST).write_text(json.dumps(manifest))
     chunk = next((copy / "shards" / "00001.zarr" / "image_tokens" / "wrist").rglob("c/*/*/*"))
