@@ -1,9 +1,10 @@
 """Benchmark: frames/s of the `worlddit cache` command against the bare encoder forward on the same frames,
-batch, dtype and device (goal: steady-state ratio >= 0.9, i.e. reading, preprocessing and writing hidden behind
-the encoder), with the command's start-up (planning, loading the encoders, the first batch) timed apart from
-its steady state (first encoder batch done to last); what the CPU side sustains per core (preprocessing and
-RGB-target pixels, and writing, each timed where it runs; reading the HDF5 files is not included); and bytes
-per frame on disk. Ends with `RESULT {json}`."""
+batch, dtype and device, the encoder timed before and after the command (their mean; a gap between the two
+shows a load shift on a shared machine). Goal: steady-state ratio >= 0.9, i.e. reading, preprocessing and
+writing hidden behind the encoder. The command's start-up (planning, loading the encoders, the first batch)
+is timed apart from its steady state (first encoder batch done to last); what the CPU side sustains per core
+(preprocessing and RGB-target pixels, and writing, each timed where it runs; reading the HDF5 files is not
+included); and bytes per frame on disk. Ends with `RESULT {json}`."""
 
 from __future__ import annotations
 
@@ -28,23 +29,29 @@ from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders
 
 
-def bare_encoder_fps(raw: Path, name: str, batch: int, device, dtype) -> tuple[float, int]:
-    """Frames/s of the encoder alone: frames preprocessed beforehand, only forward passes timed."""
-    encoder = load_image_encoder(name, random=True, device=device, dtype=dtype)
-    frames = []
-    for path in find_task_files(raw):
-        f = LiberoFile(path)
-        for key in f.demo_keys:
-            d = f.load(key)
-            frames += [preprocess_frames(d.agentview_rgb, "opengl"), preprocess_frames(d.eye_in_hand_rgb, "opengl")]
-    images = torch.cat(frames)  # both cameras: 2 images per frame, as the cache encodes them
-    encoder.encode(images[: 2 * batch])  # warm-up
-    start = time.perf_counter()
-    for i in range(0, len(images), 2 * batch):
-        encoder.encode(images[i:i + 2 * batch])
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return len(images) / 2 / (time.perf_counter() - start), len(images) // 2
+class BareEncoder:
+    """The encoder alone on the suite's frames, preprocessed beforehand: `fps()` times only forward passes."""
+
+    def __init__(self, raw: Path, name: str, batch: int, device, dtype):
+        self.encoder = load_image_encoder(name, random=True, device=device, dtype=dtype)
+        frames = []
+        for path in find_task_files(raw):
+            f = LiberoFile(path)
+            for key in f.demo_keys:
+                d = f.load(key)
+                frames += [preprocess_frames(d.agentview_rgb, "opengl"),
+                           preprocess_frames(d.eye_in_hand_rgb, "opengl")]
+        self.images = torch.cat(frames)  # both cameras: 2 images per frame, as the cache encodes them
+        self.frames, self.batch, self.device = len(self.images) // 2, batch, device
+        self.encoder.encode(self.images[: 2 * batch])  # warm-up
+
+    def fps(self) -> float:
+        start = time.perf_counter()
+        for i in range(0, len(self.images), 2 * self.batch):
+            self.encoder.encode(self.images[i:i + 2 * self.batch])
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        return self.frames / (time.perf_counter() - start)
 
 
 class Timed:
@@ -83,7 +90,8 @@ def main() -> None:
     try:
         raw = make_raw_suite(work / "raw", [[args.length] * args.episodes])
         text = save_tiny_encoders(work / "enc")["text"]
-        bare_fps, frames = bare_encoder_fps(raw, args.encoder, args.batch_size, device, dtype)
+        bare = BareEncoder(raw, args.encoder, args.batch_size, device, dtype)
+        frames, bare_before = bare.frames, bare.fps()
         cfg = CacheConfig(raw_dir=raw, suite="custom", out=work / "cache", image_encoder=args.encoder,
                           text_encoder=str(text), random_weights=True, device=args.device, dtype=args.dtype,
                           batch_size=args.batch_size, episodes_per_shard=args.episodes, token_dtype=args.token_dtype)
@@ -97,6 +105,8 @@ def main() -> None:
             for t in (batches, prepare, writes):
                 t.restore()
         whole = time.perf_counter() - start
+        bare_after = bare.fps()  # the encoder timed before and after the command: a load shift shows as a gap
+        bare_fps = (bare_before + bare_after) / 2
         shard_bytes = sum(f.stat().st_size for f in (work / "cache" / "shards").rglob("*") if f.is_file())
         total_bytes = sum(f.stat().st_size for f in (work / "cache").rglob("*") if f.is_file())
     finally:
@@ -107,7 +117,9 @@ def main() -> None:
     startup = first - start - min(args.batch_size, frames) / steady_fps  # the first batch at the steady pace
     result = {"encoder": args.encoder, "device": str(device), "dtype": str(dtype).removeprefix("torch."),
               "token_dtype": args.token_dtype, "batch_size": args.batch_size, "frames": frames,
-              "bare_encoder_frames_per_s": round(bare_fps, 2), "startup_s": round(startup, 2),
+              "bare_encoder_frames_per_s": round(bare_fps, 2),
+              "bare_encoder_before_after": [round(bare_before, 2), round(bare_after, 2)],
+              "startup_s": round(startup, 2),
               "steady_frames_per_s": round(steady_fps, 2), "steady_ratio": round(steady_fps / bare_fps, 3),
               "whole_command_frames_per_s": round(frames / whole, 2),
               "whole_ratio": round(frames / whole / bare_fps, 3),
@@ -115,7 +127,8 @@ def main() -> None:
               "write_frames_per_s_per_core": round(frames / writes.seconds, 1),
               "shard_bytes_per_frame": int(shard_bytes / frames), "cache_bytes_per_frame": int(total_bytes / frames)}
     r = result
-    rows = [("bare encoder forward", f"{bare_fps:8.2f} frames/s"),
+    rows = [("bare encoder forward", f"{bare_fps:8.2f} frames/s (mean of {bare_before:.2f} before and "
+                                     f"{bare_after:.2f} after the command)"),
             ("command start-up", f"{r['startup_s']:8.2f} s (plan, encoders; first batch's excess over steady)"),
             ("command steady state", f"{steady_fps:8.2f} frames/s"),
             ("steady ratio (goal >= 0.9)", f"{r['steady_ratio']:8.3f}"),

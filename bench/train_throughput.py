@@ -120,11 +120,15 @@ def flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def windows_per_s(order: DataOrder, epoch: int, workers: int, preload=None) -> float:
-    """Windows/s of one epoch's micro-batches of `order`, nothing else done."""
+def windows_per_s(order: DataOrder, epoch: int, workers: int, device: torch.device, preload=None) -> float:
+    """Windows/s of one epoch's micro-batches of `order`, nothing else done, as the trainer on `device` asks
+    for them (on a GPU: window mode's batches pinned, episode mode's buffers on the GPU, gathered there)."""
+    cuda = device.type == "cuda"
     start, n = time.perf_counter(), 0
-    for batch in micro_batches(order, epoch, 0, workers, preload=preload):
+    for batch in micro_batches(order, epoch, 0, workers, pin=cuda, preload=preload, device=device):
         n += len(batch["actions"])
+    if cuda:
+        torch.cuda.synchronize(device)
     return n / (time.perf_counter() - start)
 
 
@@ -193,15 +197,15 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
     Each mode's first epoch runs on a fresh reader of the cache (so it verifies every checksum); then `rounds`
     rounds of the raw read, both modes' epoch 1 and episode mode's buffer reads, interleaved so that a
     shared machine's load shifts hit all alike; each share of raw is the median of its per-round ratios."""
-    geometry, b, w = trainer.index.geometry, args.loader_batch_size, args.workers
+    geometry, b, w, device = trainer.index.geometry, args.loader_batch_size, args.workers, trainer.device
     orders = {m: DataOrder(WindowIndex(open_caches([cache_dir]), geometry), m, batch_size=b, grad_accum=1,
                            seed=0, shuffle_episodes=4) for m in MODES}
-    first = {m: windows_per_s(orders[m], 0, w) for m in MODES}  # checksums, recycled memory warmed up
+    first = {m: windows_per_s(orders[m], 0, w, device) for m in MODES}  # checksums, recycled memory warmed up
     runs: dict[str, list[float]] = {k: [] for k in ("raw", *MODES, "buffers")}
     for _ in range(args.rounds):
         runs["raw"].append(raw_read_rate(cache_dir, w))
         for m in MODES:
-            runs[m].append(windows_per_s(orders[m], 1, w))
+            runs[m].append(windows_per_s(orders[m], 1, w, device))
         runs["buffers"].append(buffer_read_rate(orders["episode"], w))
     raw = np.array(runs["raw"])
     bpw = {m: bytes_per_window(trainer.index, m) for m in MODES}
@@ -213,7 +217,7 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
         start = time.perf_counter()
         store = EpisodeFrames(orders[m].index, orders[m].episodes, torch.device("cpu"), w)
         load_s = time.perf_counter() - start
-        pre = windows_per_s(orders[m], 1, w, store)
+        pre = windows_per_s(orders[m], 1, w, device, store)
         shares = np.array(runs[m]) * bpw[m] / raw
         out |= {f"{m}_windows_per_s": round(wps, 1), f"{m}_bytes_per_window": int(bpw[m]),
                 f"{m}_preloaded_windows_per_s": round(pre, 1), f"{m}_preloaded_over_streaming": round(pre / wps, 2),
