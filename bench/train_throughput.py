@@ -192,6 +192,11 @@ def training_rates(trainer: Trainer, raw: Path, args) -> dict:
             "encode_gflop_per_sample": round(encode_flops / args.batch_size / 1e9, 2)}
 
 
+def _range(values: np.ndarray, digits: int) -> list[float]:
+    """[min, max] of one measurement's rounds, rounded: printed beside its median."""
+    return [round(float(values.min()), digits), round(float(values.max()), digits)]
+
+
 def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
     """Loader-only windows/s of both modes against the raw read of the shard files at the same parallelism.
     Each mode's first epoch runs on a fresh reader of the cache (so it verifies every checksum); then `rounds`
@@ -210,7 +215,7 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
     raw = np.array(runs["raw"])
     bpw = {m: bytes_per_window(trainer.index, m) for m in MODES}
     out = {"raw_read_mb_per_s": round(float(np.median(raw)) / 1e6, 1),
-           "raw_read_mb_per_s_range": [round(float(raw.min()) / 1e6), round(float(raw.max()) / 1e6)],
+           "raw_read_mb_per_s_range": _range(raw / 1e6, 0),
            "loader_workers": w, "loader_batch_size": b, "rounds": args.rounds}
     for m in MODES:
         wps = float(np.median(runs[m]))
@@ -223,13 +228,13 @@ def loader_rates(trainer: Trainer, cache_dir: Path, args) -> dict:
                 f"{m}_preloaded_windows_per_s": round(pre, 1), f"{m}_preloaded_over_streaming": round(pre / wps, 2),
                 f"{m}_preload_seconds": round(load_s, 2), f"{m}_mb_per_s": round(wps * bpw[m] / 1e6, 1),
                 f"{m}_of_raw_read": round(float(np.median(shares)), 3),
-                f"{m}_of_raw_read_range": [round(float(shares.min()), 3), round(float(shares.max()), 3)],
+                f"{m}_of_raw_read_range": _range(shares, 3),
                 f"{m}_first_epoch_windows_per_s": round(first[m], 1),
                 f"{m}_first_epoch_of_raw_read": round(first[m] * bpw[m] / float(np.median(raw)), 3)}
     shares = np.array(runs["buffers"]) * bpw["episode"] / raw
     out |= {"episode_buffer_reads_windows_per_s": round(float(np.median(runs["buffers"])), 1),
             "episode_buffer_reads_of_raw_read": round(float(np.median(shares)), 3),
-            "episode_buffer_reads_of_raw_read_range": [round(float(shares.min()), 3), round(float(shares.max()), 3)]}
+            "episode_buffer_reads_of_raw_read_range": _range(shares, 3)}
     return out
 
 
@@ -276,8 +281,8 @@ def main() -> None:
     if "raw_read_mb_per_s" in r:
         lo, hi = r["raw_read_mb_per_s_range"]
         rows += [(f"raw shard read, {args.workers} readers", f"{r['raw_read_mb_per_s']:10.1f} MB/s (median of "
-                  f"{r['rounds']} rounds, {lo}..{hi})")]
-        for m in ("window", "episode"):
+                  f"{r['rounds']} rounds, {lo:.0f}..{hi:.0f})")]
+        for m in MODES:
             rows += [(f"loader, {m} mode", f"{r[f'{m}_windows_per_s']:10.1f} windows/s  "
                       f"{r[f'{m}_bytes_per_window'] / 1e6:6.3f} MB/window  {r[f'{m}_mb_per_s']:8.1f} MB/s = "
                       f"{r[f'{m}_of_raw_read']:6.1%} of raw (goal 80%; rounds "

@@ -237,6 +237,8 @@ def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, l
     AUTO_DEVICE_SHARE of the GPU's free memory, else host where one copy per rank on this host (torchrun's
     LOCAL_WORLD_SIZE) fits AUTO_HOST_SHARE of its available memory, else none), or None for none. Says what
     it chose and its size; an explicit host or device that cannot hold the split is refused in one line."""
+    if mode == "none":
+        return None
     need = EpisodeFrames.nbytes(order.index, order.episodes)
     local_world = Dist.from_env().local_world
     host_free = host_available()
@@ -251,8 +253,8 @@ def preloaded(mode: str, order: DataOrder, device: torch.device, workers: int, l
         log(f"[train] preload auto: {mode} (train split {need / 1e9:.2f} GB as stored, x{local_world} ranks "
             f"on this host; {host_free / 1e9:.1f} GB host memory available"
             f"{f', {gpu_free / 1e9:.1f} GB free on the GPU' if gpu_free is not None else ''})")
-    if mode == "none":
-        return None
+        if mode == "none":
+            return None
     on_gpu = mode == "device" and gpu_free is not None
     if on_gpu and need > gpu_free:
         raise UserError(f"--preload device: the train split takes {need / 1e9:.2f} GB as stored and the GPU has "
