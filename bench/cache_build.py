@@ -23,7 +23,7 @@ import pipeline.shard_writer as shard_writer
 from common.devices import resolve_device
 from pipeline.build import CacheConfig, build_cache
 from pipeline.encoders import load_image_encoder, resolve_dtype
-from pipeline.libero_hdf5 import LiberoFile, find_task_files
+from pipeline.sources.libero_hdf5 import LiberoFile, find_task_files
 from pipeline.preprocess import preprocess_frames
 from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders

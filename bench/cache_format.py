@@ -32,7 +32,7 @@ from cache_schemas import open_cache, v1, v2  # noqa: E402
 from cache_schemas.inspect import _bytes_per_frame  # noqa: E402
 from pipeline.build import CacheConfig, build_cache  # noqa: E402
 from pipeline.encoders import load_image_encoder  # noqa: E402
-from pipeline.libero_hdf5 import FRAMES_SUFFIX, read_frames_file  # noqa: E402
+from pipeline.sources.libero_hdf5 import FRAMES_SUFFIX, read_frames_file  # noqa: E402
 from pipeline.preprocess import preprocess_frames, upright  # noqa: E402
 from pipeline.synthetic import synthetic_demo, write_task  # noqa: E402
 from pipeline.tiny_encoders import save_tiny_encoders  # noqa: E402

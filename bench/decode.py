@@ -20,7 +20,7 @@ from cache_build import bare_encoder_fps
 from common.devices import resolve_device
 from pipeline.build import CacheConfig, build_cache
 from pipeline.encoders import resolve_dtype
-from pipeline.lerobot import LeRobotSource
+from pipeline.sources.lerobot import LeRobotSource
 from pipeline.lerobot_write import LeRobotLayout, write_lerobot_dataset
 from pipeline.sources import open_source
 from pipeline.synthetic import synthetic_demo, write_task

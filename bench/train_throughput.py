@@ -29,7 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from pipeline.build import CacheConfig, build_cache
 from pipeline.encoders import load_image_encoder
-from pipeline.libero_hdf5 import LiberoFile
+from pipeline.sources.libero_hdf5 import LiberoFile
 from pipeline.preprocess import preprocess_frames, rgb_targets
 from pipeline.synthetic import make_raw_suite
 from pipeline.tiny_encoders import save_tiny_encoders

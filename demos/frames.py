@@ -21,7 +21,7 @@ from common.errors import ConfigError, UserError
 from demos.record import find_plan
 from demos.runs import (EPISODES_DIR, claim_episode_dir, config_record, episode_file, finished_run,
                         load_episode_file, requested_init_states, run_per_task, save_episode_file)
-from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, write_frames_file
+from pipeline.sources.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, write_frames_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, task_info
 from simulator.protocol import CAMERA_SIZE
 

@@ -18,7 +18,7 @@ import numpy as np
 from demos.expert import GraspPlan, PickPlaceExpert
 from demos.runs import (EPISODES_DIR, claim_episode_dir, config_record, episode_file, finished_run,
                         load_episode_file, requested_init_states, run_per_task, save_episode_file)
-from pipeline.libero_hdf5 import RawDemo, write_libero_file
+from pipeline.sources.libero_hdf5 import RawDemo, write_libero_file
 from simulator import IMAGE_CONVENTION, LiberoEnv, TaskInfo, frames_from_obs, state_from_obs, task_info
 from simulator.libero_env import env_class_name, env_kwargs
 from simulator.protocol import CAMERA_SIZE

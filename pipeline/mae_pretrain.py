@@ -21,7 +21,7 @@ from common.progress import progress
 
 from common.devices import resolve_device
 from common.files import atomic_write
-from pipeline.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, read_frames_file
+from pipeline.sources.libero_hdf5 import FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, read_frames_file
 from pipeline.preprocess import TARGET_PATCH_DIM, normalize_patches, patchify, preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
 

@@ -55,9 +55,8 @@ def plan_cache(source: Source, episodes_per_shard: int, max_episodes: int | None
     for ref in source.episodes():
         if max_episodes is not None and len(episodes) >= max_episodes:
             break
-        actions = source.actions(ref)
-        keep = np.flatnonzero(noop_keep_mask(actions)) if drop_noops else None
-        length = len(actions) if keep is None else len(keep)
+        keep = np.flatnonzero(noop_keep_mask(source.actions(ref))) if drop_noops else None
+        length = source.length(ref) if keep is None else len(keep)  # metadata only unless no-ops are dropped
         if length == 0:
             continue
         episodes.append(EpisodePlan(len(episodes), ref.task_index, ref, source.origin(ref), keep, length,

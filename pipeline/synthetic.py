@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.libero_hdf5 import RawDemo, write_libero_file
+from pipeline.sources.libero_hdf5 import RawDemo, write_libero_file
 
 
 def synthetic_demo(rng: np.random.Generator, length: int, size: int = 128) -> RawDemo:

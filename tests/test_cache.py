@@ -21,7 +21,7 @@ from cli import app
 from conftest import cache_args, tree_bytes
 from pipeline.synthetic import make_raw_suite, synthetic_demo, write_task
 from pipeline.encoders import load_image_encoder
-from pipeline.libero_hdf5 import LiberoFile
+from pipeline.sources.libero_hdf5 import LiberoFile
 from pipeline.plan import noop_keep_mask, split_of
 from pipeline.preprocess import TARGET_PATCH_INDICES, preprocess_frames
 

@@ -25,7 +25,7 @@ from cli import app
 from common.errors import UserError
 from pipeline.build import CacheConfig, DiskSpaceError, build_cache
 from pipeline.encoders import load_image_encoder
-from pipeline.libero_hdf5 import LiberoFile
+from pipeline.sources.libero_hdf5 import LiberoFile
 from pipeline.preprocess import TARGET_ROWS, preprocess_frames, rgb_targets
 from pipeline.shard_writer import DiskFullError
 from training import TrainConfig, Trainer, train

@@ -16,7 +16,7 @@ from cache_schemas import open_cache
 from cli import app
 from model.io import load_policy
 from pipeline.encoders import load_image_encoder
-from pipeline.libero_hdf5 import FRAMES_SUFFIX, read_frames_file
+from pipeline.sources.libero_hdf5 import FRAMES_SUFFIX, read_frames_file
 from pipeline.preprocess import preprocess_frames
 from pipeline.tiny_encoders import TINY_VIT
 from simulator import IMAGE_CONVENTION, LiberoEnv, frames_from_obs, state_from_obs, task_info

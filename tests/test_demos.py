@@ -11,7 +11,7 @@ import pytest
 
 from demos.expert import GraspPlan, PickPlaceExpert
 from demos.record import DemoDataConfig, action_noise_seed, pick_and_place_objects, rollout, write_task_file
-from pipeline.libero_hdf5 import LiberoFile
+from pipeline.sources.libero_hdf5 import LiberoFile
 from simulator import LiberoEnv, frames_from_obs, state_from_obs
 
 pytestmark = pytest.mark.sim
@@ -157,7 +157,7 @@ def test_a_finished_recording_is_reused_and_one_with_other_settings_refused(reco
 def test_rendered_frames_survive_a_crash_and_are_not_rendered_again(tmp_path):
     from demos.frames import DemoFramesConfig, record_frames
     from demos.runs import EPISODES_DIR, claim_episode_dir, episode_file, save_episode_file
-    from pipeline.libero_hdf5 import read_frames_file
+    from pipeline.sources.libero_hdf5 import read_frames_file
 
     # An interrupted run left init state 5 rendered (two frame pairs) and init state 6 failed (none).
     settings = {"suite": "libero_spatial", "stride": 4, "steps_after_success": 10}

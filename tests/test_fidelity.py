@@ -25,7 +25,7 @@ from model import WorldDiTConfig, WorldDiTPolicy
 from model.io import load_policy
 from model.params import accounting
 from pipeline.encoders import load_encoders
-from pipeline.libero_hdf5 import LiberoFile
+from pipeline.sources.libero_hdf5 import LiberoFile
 from test_model import CFG, make_batch, make_stats, randomized
 from test_train import edited_copy, tiny
 from training import TrainConfig, Trainer, train

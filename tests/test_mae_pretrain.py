@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from pipeline.encoders import load_image_encoder
-from pipeline.libero_hdf5 import (
+from pipeline.sources.libero_hdf5 import (
     FRAME_KEYS, FRAMES_SUFFIX, LiberoFile, LiberoFormatError, find_task_files, read_frames_file, write_frames_file,
 )
 from pipeline.mae_pretrain import MaskedAutoencoder, load_frames

@@ -18,8 +18,8 @@ from typer.testing import CliRunner
 from cache_schemas import open_cache
 from cli import app
 from conftest import cache_args
-from pipeline.libero_hdf5 import LiberoFile, instruction_from_file_name
-from pipeline.lerobot import LeRobotFormatError, LeRobotSource
+from pipeline.sources.libero_hdf5 import LiberoFile, instruction_from_file_name
+from pipeline.sources.lerobot import LeRobotFormatError, LeRobotSource
 from pipeline.lerobot_write import LeRobotLayout, write_lerobot_dataset, write_video
 from pipeline.plan import noop_keep_mask
 from pipeline.sources import open_source

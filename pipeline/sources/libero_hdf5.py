@@ -13,18 +13,14 @@ import numpy as np
 
 from cache_schemas.v1 import task_name
 from common.files import atomic_write
-from pipeline.sources import DemoArrays, EpisodeRef, SourceFormatError, SourceTask
+from pipeline.sources import checks
+from pipeline.sources.base import DemoArrays, EpisodeRef, SourceFormatError, SourceTask
 from simulator.protocol import IMAGE_CONVENTION as RENDERED_CONVENTION
 
-# obs/<key>: trailing shape (None = any size) and dtype kind ("u" uint8 images, "f" float).
-OBS_ARRAYS = {
-    "agentview_rgb": ((None, None, 3), "u"),
-    "eye_in_hand_rgb": ((None, None, 3), "u"),
-    "ee_states": ((6,), "f"),
-    "gripper_states": ((2,), "f"),
-    "joint_states": ((7,), "f"),
-}
-DEMO_ARRAYS = {"actions": ((7,), "f")}
+# Where each DemoArrays field lies in a demo group.
+ARRAY_PATHS = {"agentview_rgb": "obs/agentview_rgb", "eye_in_hand_rgb": "obs/eye_in_hand_rgb",
+               "ee_states": "obs/ee_states", "gripper_states": "obs/gripper_states",
+               "joint_states": "obs/joint_states", "actions": "actions"}
 DEMO_KEY = re.compile(r"^demo_(\d+)$")
 
 
@@ -101,16 +97,14 @@ class LiberoFile:
         self.path = Path(path)
         try:
             with h5py.File(self.path, "r") as f:
-                if "data" not in f:
-                    raise self._error("", "data", "missing group")
-                data = f["data"]
+                data = _node(f, ("data",), self._error(""), h5py.Group)
                 self.attrs = {k: _decode(v) for k, v in data.attrs.items()}
                 keys = [k for k in data.keys() if DEMO_KEY.match(k)]
-        except OSError as e:  # unreadable, truncated or not HDF5 at all
+        except (OSError, TypeError, ValueError) as e:  # unreadable, truncated, not HDF5, attributes of no numpy type
             raise LiberoFormatError(f"{self.path}: cannot be read as HDF5 ({e})") from e
         self.demo_keys = sorted(keys, key=lambda k: int(DEMO_KEY.match(k).group(1)))  # demo_2 before demo_10
         if not self.demo_keys:
-            raise self._error("", "data", "no demo_<i> groups")
+            raise self._error("")("data", "no demo_<i> groups")
         self.variant = "original" if self.attrs else "regenerated"
         if self.variant == "regenerated":
             self.instruction, self.instruction_from = instruction_from_file_name(self.path.name), "file name"
@@ -119,78 +113,112 @@ class LiberoFile:
         self.instruction, self.instruction_from = self._instruction(), "problem_info"
         self.image_convention = self._require_attr("macros_image_convention")
         if self.image_convention not in ("opengl", "opencv"):
-            raise self._error("", "macros_image_convention", f"unknown convention {self.image_convention!r}")
+            raise self._error("")("macros_image_convention", f"unknown convention {self.image_convention!r}")
 
     @property
     def task_name(self) -> str:
         return task_name(self.path.name)
 
-    def _error(self, demo: str, key: str, what: str) -> LiberoFormatError:
-        where = "/".join(p for p in ("data", demo, key) if p)
-        return LiberoFormatError(f"{self.path}: {where}: {what}")
+    def _where(self, demo: str, key: str) -> str:
+        return f"{self.path}: " + "/".join(p for p in ("data", demo, key) if p)
+
+    def _error(self, demo: str):
+        """A function (key, what) -> LiberoFormatError naming this file, the demo and the key."""
+        return lambda key, what: LiberoFormatError(f"{self._where(demo, key)}: {what}")
 
     def _require_attr(self, name: str):
         if name not in self.attrs:
-            raise self._error("", f"attrs[{name!r}]", "missing attribute")
-        return self.attrs[name]
+            raise self._error("")(f"attrs[{name!r}]", "missing attribute")
+        value = self.attrs[name]
+        if not isinstance(value, str):
+            raise self._error("")(f"attrs[{name!r}]", f"{value!r}, expected a string")
+        return value
 
     def _instruction(self) -> str:
         raw = self._require_attr("problem_info")
         try:
             instruction = json.loads(raw)["language_instruction"]
         except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise self._error("", "attrs['problem_info']", f"no language_instruction in {raw!r}") from e
-        return " ".join(instruction) if isinstance(instruction, list) else str(instruction)
+            raise self._error("")("attrs['problem_info']", f"no language_instruction in {raw[:200]!r}") from e
+        words = instruction if isinstance(instruction, list) else [instruction]
+        if not words or not all(isinstance(w, str) for w in words) or not " ".join(words).strip():
+            raise self._error("")("attrs['problem_info']", f"language_instruction {instruction!r}, expected text")
+        return " ".join(words)
+
+    def length(self, demo: str) -> int:
+        """The demo's number of steps, from its declared shapes (nothing read)."""
+        with self._open(demo) as f:
+            return self._declared(f, demo, tuple(ARRAY_PATHS))[1]
 
     def actions(self, demo: str) -> np.ndarray:
         """(T, 7) float32 actions only: cheap, for planning (no-op filtering, lengths, statistics)."""
-        with h5py.File(self.path, "r") as f:
-            return self._read(f, demo, "actions", DEMO_ARRAYS["actions"])
+        return self.load(demo, ("actions",)).actions
 
     def load(self, demo: str, keys: tuple[str, ...] | None = None) -> DemoArrays:
-        """Read and validate one demo: every array present, of the right shape and dtype, finite, one length."""
-        wanted = set(keys or (*OBS_ARRAYS, *DEMO_ARRAYS))
-        try:
-            with h5py.File(self.path, "r") as f:
-                out = {}
-                for key, spec in {**OBS_ARRAYS, **DEMO_ARRAYS}.items():
-                    path = key if key in DEMO_ARRAYS else f"obs/{key}"
-                    out[key] = self._read(f, demo, path, spec) if key in wanted else None
-        except OSError as e:
-            raise self._error(demo, "", f"read failed, file truncated or corrupt ({e})") from e
-        lengths = {k: len(v) for k, v in out.items() if v is not None}
-        if len(set(lengths.values())) > 1:
-            raise self._error(demo, "", f"arrays of different lengths {lengths}")
-        return DemoArrays(**out)
+        """Read and validate one demo (`keys`: only these DemoArrays fields, the others None). Every array's
+        declared shape, dtype and layout is checked, for all of the demo's arrays, before any is read."""
+        wanted = tuple(keys or ARRAY_PATHS)
+        where = {name: self._where(demo, ARRAY_PATHS[name]) for name in wanted}
+        with self._open(demo) as f:
+            datasets, _ = self._declared(f, demo, tuple(ARRAY_PATHS))
+            out = {}
+            for name in wanted:
+                try:
+                    out[name] = datasets[name][()]
+                except OSError as e:
+                    raise LiberoFormatError(f"{where[name]}: read failed, file truncated or corrupt ({e})") from e
+        return checks.demo(out, where, self._where(demo, ""))
 
-    def _read(self, f: h5py.File, demo: str, key: str, spec) -> np.ndarray:
-        trailing, kind = spec
-        group = f["data"].get(demo)
-        if group is None:
-            raise self._error(demo, "", "missing demo group")
-        if key not in group:
-            raise self._error(demo, key, "missing key")
-        ds = group[key]
-        if not isinstance(ds, h5py.Dataset):
-            raise self._error(demo, key, "expected a dataset")
-        if ds.ndim != 1 + len(trailing) or any(t is not None and t != s for t, s in zip(trailing, ds.shape[1:])):
-            want = ("T", *("*" if t is None else t for t in trailing))
-            raise self._error(demo, key, f"shape {ds.shape}, expected ({', '.join(map(str, want))})")
-        if ds.shape[0] == 0:
-            raise self._error(demo, key, "empty demo (0 steps)")
-        if kind == "u" and ds.dtype != np.uint8:
-            raise self._error(demo, key, f"dtype {ds.dtype}, expected uint8")
-        if kind == "f" and ds.dtype.kind != "f":
-            raise self._error(demo, key, f"dtype {ds.dtype}, expected a float dtype")
+    def _open(self, demo: str) -> h5py.File:
         try:
-            x = ds[()]
+            return h5py.File(self.path, "r")
         except OSError as e:
-            raise self._error(demo, key, f"read failed, file truncated or corrupt ({e})") from e
-        if kind == "f":
-            if not np.isfinite(x).all():
-                raise self._error(demo, key, "contains NaN or inf")
-            x = x.astype(np.float32)
-        return x
+            raise self._error(demo)("", f"read failed, file truncated or corrupt ({e})") from e
+
+    def _declared(self, f: h5py.File, demo: str, names: tuple[str, ...]) -> tuple[dict, int]:
+        """({name: dataset}, steps) of a demo's arrays, every one checked as declared: a dataset of this file
+        (no external link, external storage or virtual layout), its dtype, shape, and stored bytes."""
+        error = self._error(demo)
+        if _node(f, ("data",), self._error(""), h5py.Group).get(demo, getlink=True) is None:
+            raise error("", "missing demo group")
+        group = _node(f, ("data", demo), self._error(""), h5py.Group)
+        datasets, shapes, where = {}, {}, {}
+        for name in names:
+            ds = datasets[name] = _node(group, tuple(ARRAY_PATHS[name].split("/")), error, h5py.Dataset)
+            where[name] = self._where(demo, ARRAY_PATHS[name])
+            checks.dtype(ds.dtype, name, where[name])
+            shapes[name] = ds.shape
+        length = checks.declared(shapes, where, self._where(demo, ""))
+        for name, ds in datasets.items():
+            checks.expansion(ds.size * ds.dtype.itemsize, ds.id.get_storage_size(), where[name])
+        return datasets, length
+
+
+def _node(parent: h5py.Group, parts: tuple[str, ...], error, kind: type):
+    """parent/parts[0]/parts[1]/..., refused unless every link on the way is in this file and the object is of
+    `kind`: an HDF5 external link, external storage or a virtual dataset would read bytes from another file."""
+    node, done = parent, []
+    for part in parts:
+        done.append(part)
+        here = "/".join(done)
+        link = node.get(part, getlink=True) if isinstance(node, h5py.Group) else None
+        if link is None:
+            raise error(here, "missing key")
+        if isinstance(link, h5py.ExternalLink):
+            raise error(here, f"an HDF5 external link to {link.filename}:{link.path}; data from outside the file "
+                              f"is refused")
+        node = node[part]
+    if node.file.filename != parent.file.filename:
+        raise error(here, f"resolves into another file ({node.file.filename}); data from outside the file is refused")
+    if not isinstance(node, kind):
+        raise error(here, f"expected {'a dataset' if kind is h5py.Dataset else 'a group'}")
+    if isinstance(node, h5py.Dataset):
+        if node.is_virtual:
+            raise error(here, "a virtual dataset (mapped from other files); data from outside the file is refused")
+        if node.external:
+            raise error(here, f"external storage in {[e[0] for e in node.external]}; data from outside the file is "
+                              f"refused")
+    return node
 
 
 def _decode(v):
@@ -226,6 +254,9 @@ class LiberoSuite:
 
     def episodes(self) -> list[EpisodeRef]:
         return [EpisodeRef(i, f.path.name, key) for i, f in enumerate(self.task_files) for key in f.demo_keys]
+
+    def length(self, ep: EpisodeRef) -> int:
+        return self.task_files[ep.task_index].length(ep.key)
 
     def actions(self, ep: EpisodeRef) -> np.ndarray:
         return self.task_files[ep.task_index].actions(ep.key)
@@ -273,10 +304,14 @@ def read_frames_file(path: Path) -> tuple[dict[str, np.ndarray], str]:
     """({key: (N, H, W, 3) uint8}, image convention) of a frames file, validated."""
     try:
         with h5py.File(path, "r") as f:
-            missing = [k for k in FRAME_KEYS if k not in f]
+            missing = [k for k in FRAME_KEYS if f.get(k, getlink=True) is None]
             if missing:
                 raise LiberoFormatError(f"{path}: missing datasets {missing} (expected {list(FRAME_KEYS)})")
-            frames = {k: f[k][()] for k in FRAME_KEYS}
+            error = lambda key, what: LiberoFormatError(f"{path}: {key}: {what}")  # noqa: E731
+            datasets = {k: _node(f, (k,), error, h5py.Dataset) for k in FRAME_KEYS}
+            for k, ds in datasets.items():
+                checks.expansion(ds.size * ds.dtype.itemsize, ds.id.get_storage_size(), f"{path}: {k}")
+            frames = {k: ds[()] for k, ds in datasets.items()}
             convention = _decode(f.attrs.get("macros_image_convention", ""))
     except OSError as e:
         raise LiberoFormatError(f"{path}: cannot be read as HDF5 ({e})") from e

@@ -1,11 +1,8 @@
-"""Where stage one's demonstrations come from: one small interface over every supported source, so planning
-and shard writing never know which format they read (docs/DATA_SOURCES.md).
+"""The interface every source implements and the types it hands out (docs/DATA_SOURCES.md).
 
-A source is a whole input directory: one suite's LIBERO HDF5 task files (`pipeline.libero_hdf5`, the original
-files or openvla's regenerated "no_noops" ones) or one LeRobot dataset (`pipeline.lerobot`, v2.x or v3.0). It
-lists its tasks (LIBERO task name + instruction), its episodes, and hands out each episode's arrays in the raw
-HDF5 layout (`DemoArrays`) together with the image convention its frames are stored in, so that the cached
-tokens of one physical frame are the same whichever source it came from."""
+A source is a whole input directory. It lists its tasks (LIBERO task name + instruction), its episodes, and hands
+out each episode's arrays in the raw HDF5 layout (`DemoArrays`) together with the image convention its frames
+are stored in, so that the cached tokens of one physical frame are the same whichever source it came from."""
 
 from __future__ import annotations
 
@@ -15,9 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from common.errors import ConfigError, UserError
-
-SOURCE_KINDS = ("auto", "libero-hdf5", "lerobot")
+from common.errors import UserError
 
 
 class SourceFormatError(UserError, ValueError):
@@ -76,8 +71,11 @@ class Source(Protocol):
     def episodes(self) -> list[EpisodeRef]:
         """All episodes, grouped by task in task order."""
 
+    def length(self, ep: EpisodeRef) -> int:
+        """The episode's number of steps, from metadata only (declared shapes, episode records): for planning."""
+
     def actions(self, ep: EpisodeRef) -> np.ndarray:
-        """(T, 7) float32 actions only: cheap, for planning."""
+        """(T, 7) float32 actions only: cheap, for planning that filters no-ops."""
 
     def load(self, ep: EpisodeRef) -> DemoArrays:
         """Every cached array of one episode, validated."""
@@ -87,37 +85,3 @@ class Source(Protocol):
 
     def origin(self, ep: EpisodeRef) -> dict:
         """Where the episode came from (file + demo key, or dataset + episode index + files), JSON-ready."""
-
-
-def detect_kind(root: Path) -> str:
-    """'lerobot' for a directory with meta/info.json, 'libero-hdf5' for one with *_demo.hdf5 files."""
-    root = Path(root)
-    if (root / "meta" / "info.json").is_file():
-        return "lerobot"
-    if any(root.glob("*_demo.hdf5")):
-        return "libero-hdf5"
-    raise FileNotFoundError(f"{root}: neither LIBERO HDF5 task files (*_demo.hdf5) nor a LeRobot dataset "
-                            f"(meta/info.json); pass the directory that holds one of them")
-
-
-def open_source(root: Path, kind: str = "auto", suite: str | None = None,
-                camera_keys: tuple[str, str] | None = None) -> Source:
-    """The source in `root`, of `kind` (one of SOURCE_KINDS). `suite` keeps a multi-suite LeRobot dataset's
-    episodes of that LIBERO suite; `camera_keys` (primary, wrist) overrides LeRobot camera detection."""
-    if kind not in SOURCE_KINDS:
-        raise ConfigError(f"--source {kind!r}: expected one of {', '.join(SOURCE_KINDS)}")
-    kind = detect_kind(root) if kind == "auto" else kind
-    if kind == "lerobot":
-        from pipeline.lerobot import LeRobotSource
-
-        return LeRobotSource(root, suite=suite, camera_keys=camera_keys)
-    if camera_keys is not None:
-        raise ConfigError("--camera-keys applies to LeRobot datasets only; LIBERO HDF5 files name their cameras")
-    from pipeline.libero_hdf5 import LiberoSuite
-
-    return LiberoSuite(root)
-
-
-def source_of(cfg) -> Source:
-    """The source a cache configuration (pipeline.build.CacheConfig) names."""
-    return open_source(cfg.raw_dir, cfg.source, cfg.suite, cfg.camera_keys)
