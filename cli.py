@@ -431,6 +431,23 @@ def select_(
                                     device=device, ensemble_k=ensemble_k)))
 
 
+@app.command("export-lerobot")
+def export_lerobot(
+    checkpoint: Path = typer.Argument(..., exists=True, callback=_checkpoint,
+                                      help="A policy checkpoint folder, or a run folder (its newest checkpoint)."),
+    out: Path = typer.Option(..., help="Folder to create: what `lerobot-eval --policy.path=DIR` loads."),
+    image_weights: Optional[Path] = typer.Option(None, help="The checkpoint's image-encoder weights file, if it "
+                                                 "moved since training (its recorded checksum is checked)."),
+    text_encoder: Optional[str] = typer.Option(None, help="The checkpoint's text encoder (save_pretrained dir), "
+                                               "if it moved since training (checksum checked)."),
+) -> None:
+    """A checkpoint as a self-contained LeRobot policy folder (weights, encoders, processors; docs/LEROBOT.md)."""
+    from evaluation.export_lerobot import ExportConfig, export_lerobot as export
+
+    typer.echo(export(ExportConfig(checkpoint=checkpoint, out=out, image_weights=image_weights,
+                                   text_encoder=text_encoder)))
+
+
 # ---- the embedded demo: `demo-data`, `demo-frames` -------------------------------------------------------
 # Options both demo commands take (one definition each; the values' defaults are the configs').
 _DEMO_SUITE = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite.")
