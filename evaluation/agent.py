@@ -41,14 +41,20 @@ class _Episode:
 
 
 class Agent:
-    """`start(slot, instruction)`, then per step `observe({slot: obs})` and `act([slot, ...])`."""
+    """`start(slot, instruction)`, then per step `observe({slot: obs})` and `act([slot, ...])`; `predict(slots)`
+    is the raw chunks of the slots' current contexts, without a step (for callers that ensemble themselves).
+
+    `image_convention` is how the observed frames are oriented: 'opengl' (upside down, as this project's
+    simulator renders them) or 'opencv' (upright, as LeRobot's LIBERO environment hands them over); the frames
+    are turned upright once, in the shared preprocessing, so either source gives the policy the same images.
+    """
 
     def __init__(self, policy, image_encoder, text_encoder, device: torch.device, ensemble_k: float = ENSEMBLE_K,
-                 seed: int = 0):
+                 seed: int = 0, image_convention: str = IMAGE_CONVENTION):
         if policy.config.horizon < EXECUTED_ACTIONS:
             raise ConfigError(f"policy horizon {policy.config.horizon} < {EXECUTED_ACTIONS} executed actions")
         self.policy, self.image_encoder, self.text_encoder = policy, image_encoder, text_encoder
-        self.device, self.ensemble_k = torch.device(device), ensemble_k
+        self.device, self.ensemble_k, self.image_convention = torch.device(device), ensemble_k, image_convention
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self._text: dict[str, torch.Tensor] = {}
         self._episodes: dict[int, _Episode] = {}
@@ -64,7 +70,7 @@ class Agent:
         if not observations:
             return
         frames = np.stack([obs[view] for obs in observations.values() for view in VIEWS])
-        tokens = self.image_encoder.encode(preprocess_frames(frames, IMAGE_CONVENTION)).to(self.device)
+        tokens = self.image_encoder.encode(preprocess_frames(frames, self.image_convention)).to(self.device)
         tokens = tokens.view(len(observations), len(VIEWS), *tokens.shape[1:])
         for (slot, obs), slot_tokens in zip(observations.items(), tokens):
             self._episodes[slot].push({
@@ -77,7 +83,7 @@ class Agent:
     def act(self, slots: list[int]) -> dict[int, tuple[np.ndarray, Optional[np.ndarray]]]:
         """{slot: (action (7,) to execute now, chunk (H, 7) predicted at this step or None)}; advances a step."""
         due = [s for s in slots if self._episodes[s].step % EXECUTED_ACTIONS == 0]
-        chunks = dict(zip(due, self._predict(due))) if due else {}
+        chunks = dict(zip(due, self.predict(due))) if due else {}
         actions = {}
         for slot in slots:
             episode = self._episodes[slot]
@@ -87,7 +93,9 @@ class Agent:
             episode.step += 1
         return actions
 
-    def _predict(self, slots: list[int]) -> np.ndarray:
+    @torch.inference_mode()
+    def predict(self, slots: list[int]) -> np.ndarray:
+        """(len(slots), H, 7) raw action chunks, float32, from each slot's last C observations."""
         episodes = [self._episodes[s] for s in slots]
         obs = {key: torch.stack([torch.stack(list(e.history[key])) for e in episodes]) for key in _HISTORY_KEYS}
         obs[TEXT_EMBEDS] = torch.stack([e.text_embeds for e in episodes])
