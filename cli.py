@@ -330,6 +330,10 @@ def train(
         None, callback=_choice(_defined("model.config", "LOSS_REDUCTIONS")),
         help="mean (over elements; default) | sum (per sample: the paper's squared norms, which weighs RGB "
                    "about 2000x more against actions)."),
+    objective: Optional[str] = typer.Option(
+        None, callback=_choice(_defined("training.config", "OBJECTIVES")),
+        help="world (action and future-RGB losses; default) | action-only (the RGB loss weighted 0: its tokens "
+             "and head built but not trained; the world objective's ablation)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Build everything, open the caches, print the plan "
                                  "(network, windows, global batch, schedule, checkpoints) and exit: writes nothing."),
 ) -> None:
@@ -343,7 +347,7 @@ def train(
         workers=workers, preload=preload,
         val_every=val_every, save_every=save_every, keep=keep, log_every=log_every, device=device, seed=seed,
         context_steps=context_steps, horizon=horizon, pad_start=pad_start, state_noise=state_noise,
-        rgb_patches=rgb_patches, loss_reduction=loss_reduction)
+        rgb_patches=rgb_patches, loss_reduction=loss_reduction, objective=objective)
     trainer = Trainer(cfg)
     if dry_run:
         typer.echo(trainer.plan())

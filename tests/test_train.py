@@ -388,3 +388,36 @@ def test_each_task_keeps_one_instruction_across_caches(cache_dir, tmp_path):
     pq.write_table(tasks.set_column(1, "instruction", pa.array(words)), reworded / "tasks.parquet")
     with pytest.raises(CacheError, match="TASK_0_pick_thing_0 is instructed"):
         Trainer(TrainConfig.preset("tiny", caches=[cache_dir, reworded], out=tmp_path / "r", device="cpu"))
+
+
+def test_action_only_objective_trains_actions_and_leaves_the_rgb_path_untrained(cache_dir, tmp_path):
+    """--objective action-only: the RGB tokens and head are built, yet no gradient reaches them; the action loss
+    still falls; the choice is recorded in train_config.json."""
+    def gradients(objective: str) -> dict[str, torch.Tensor]:
+        trainer = Trainer(tiny(cache_dir, tmp_path / objective, objective=objective))
+        batch = WindowBatches(trainer.index).fill(list(range(4)))
+        trainer.policy.compute_loss(batch, torch.Generator().manual_seed(0))["loss"].backward()
+        return {name: p.grad for name, p in trainer.policy.named_parameters()}
+
+    world, action_only = gradients("world"), gradients("action-only")
+    assert world.keys() == action_only.keys()  # the same network
+    rgb = [n for n in world if ".rgb_" in n or n.startswith("rgb_")]
+    assert rgb and any(world[n].abs().sum() > 0 for n in rgb)  # (zero-initialized heads get none at first)
+    assert all(action_only[n] is None or not action_only[n].any() for n in rgb)
+    assert action_only["net.action_head.linear.weight"].abs().sum() > 0
+
+    trainer = Trainer(tiny(cache_dir, tmp_path / "run", objective="action-only", max_steps=50, batch_size=8,
+                           lr=3e-3, val_every=25, val_batches=None))
+    before = trainer.validate()["val_loss_action"]  # fixed batches and noise: comparable across steps
+    trainer.run()
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["val_loss_action"] < 0.85 * before, (before, rows[-1]["val_loss_action"])
+    assert all(r["loss"] == pytest.approx(0.1 * r["loss_action"]) for r in rows)  # w_action x L_action alone
+
+    cli_run = tmp_path / "cli_run"
+    result = CliRunner().invoke(cli.app, ["train", "--cache", str(cache_dir), "--out", str(cli_run), "--preset",
+                                          "tiny", "--objective", "action-only", "--max-steps", "1", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((cli_run / "train_config.json").read_text())["network"]["objective"] == "action-only"
+    with pytest.raises(ConfigError, match="objective"):
+        tiny(cache_dir, cli_run, objective="rgb-only")

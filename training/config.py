@@ -20,6 +20,10 @@ from model.config import WorldDiTConfig
 
 SHUFFLE_MODES = ("window", "episode")
 PRELOAD_MODES = ("none", "host", "device", "auto")
+# What trains the network: "world", the action and the future-RGB flow-matching losses (the paper's); or
+# "action-only", the RGB loss weighted 0 (the ablation of the world objective: the RGB tokens and head are still
+# built, initialized as in "world" and their loss logged, but no gradient reaches them or comes from them).
+OBJECTIVES = ("world", "action-only")
 STATS_SOURCES = ("caches", "init")
 
 
@@ -36,12 +40,20 @@ class NetworkSettings:
     loss_reduction: str = WorldDiTConfig.loss_reduction  # model.config.LOSS_REDUCTIONS: mean | the paper's norms
     state_noise: float = WorldDiTConfig.state_noise  # std of noise on the standardized state inputs
     rgb_patches: Optional[int] = None              # RGB patches per camera predicted, of the cached 64 (None: all)
+    objective: str = "world"                       # OBJECTIVES: world | action-only (w_rgb taken as 0)
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ConfigError(f"objective {self.objective!r}: choose from {OBJECTIVES}")
 
     def overrides(self) -> dict[str, Any]:
         """The WorldDiTConfig fields these settings fix, on top of the preset's."""
-        chosen = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("preset", "rgb_patches")}
+        chosen = {f.name: getattr(self, f.name) for f in fields(self)
+                  if f.name not in ("preset", "rgb_patches", "objective")}
         if self.rgb_patches is not None:
             chosen["rgb_patches_per_camera"] = self.rgb_patches
+        if self.objective == "action-only":
+            chosen["w_rgb"] = 0.0
         return chosen
 
 
@@ -50,7 +62,7 @@ class NetworkSettings:
 # flat overrides too (--context-steps, --state-noise, ...).
 FLAT_NETWORK_KEYS = {"model": "preset", "context_steps": "context_steps", "horizon": "horizon",
                      "w_action": "w_action", "w_rgb": "w_rgb", "loss_reduction": "loss_reduction",
-                     "state_noise": "state_noise", "rgb_patches": "rgb_patches"}
+                     "state_noise": "state_noise", "rgb_patches": "rgb_patches", "objective": "objective"}
 
 
 @dataclass
@@ -168,8 +180,8 @@ class TrainConfig:
 RESUME_FIELDS = ("network.preset", "stats", "batch_size", "grad_accum", "lr", "weight_decay", "betas",
                  "warmup_epochs", "warmup_steps", "min_lr_ratio", "max_grad_norm", "ema_decay", "network.w_action",
                  "network.w_rgb", "network.loss_reduction", "network.state_noise", "network.context_steps",
-                 "network.horizon", "pad_start", "network.rgb_patches", "shuffle", "shuffle_episodes", "seed", "epochs",
-                 "max_steps")
+                 "network.horizon", "pad_start", "network.rgb_patches", "network.objective", "shuffle",
+                 "shuffle_episodes", "seed", "epochs", "max_steps")
 
 PRESETS = {
     "tiny": TrainConfig(network=NetworkSettings(preset="tiny"), epochs=4, batch_size=4, lr=1e-3, warmup_steps=2,

@@ -178,7 +178,8 @@ class Trainer:
             f"[train] schedule {self.total_steps} steps ({self.steps_per_epoch} steps/epoch), lr {cfg.lr:g} with "
             f"{self.warmup_steps} warmup steps, cosine to {cfg.lr * cfg.min_lr_ratio:g}; weight decay "
             f"{cfg.weight_decay:g}, grad clip {cfg.max_grad_norm:g}, loss {net.w_action:g} x action + "
-            f"{net.w_rgb:g} x RGB ({net.loss_reduction} reduction); {self.device}{' bf16' if self.bf16 else ''}"
+            f"{net.w_rgb:g} x RGB ({net.loss_reduction} reduction, objective {cfg.network.objective}); "
+            f"{self.device}{' bf16' if self.bf16 else ''}"
             f"{', compiled' if cfg.compile else ''}",
             f"[train] output   {cfg.out}: a checkpoint every {cfg.save_every} steps, the last {cfg.keep} kept"
             f"{f', EMA {cfg.ema_decay:g}' if cfg.ema_decay else ''}; validation every {cfg.val_every} steps "
