@@ -74,7 +74,7 @@ class Timed:
         setattr(self.owner, self.name, self.original)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--encoder", default="vit_base_patch16_224.mae")
     p.add_argument("--episodes", type=int, default=6)
@@ -83,7 +83,7 @@ def main() -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--dtype", default="auto")
     p.add_argument("--token-dtype", default="float16")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     work = Path(tempfile.mkdtemp(prefix="bench_cache_"))
@@ -142,6 +142,7 @@ def main() -> None:
     for k, v in rows:
         print(f"  {k:<28} {v}")
     print("RESULT " + json.dumps(result))
+    return result
 
 
 if __name__ == "__main__":

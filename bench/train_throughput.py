@@ -39,6 +39,7 @@ from training.loader import EpisodeFrames, bytes_per_window, micro_batches
 from training.order import DataOrder
 
 BENCH_VIT = "vit_embed768_patch16_224"
+ONLINE_VIT = "vit_base_patch16_224.mae"  # the frozen encoder online encoding runs (random weights)
 MODES = ("window", "episode")
 generate_default_cfgs({BENCH_VIT: {"num_classes": 0, "input_size": (3, 224, 224)}})
 
@@ -61,9 +62,10 @@ def make_cache(work: Path, episodes: int, length: int) -> Path:
 class OnlineBatches:
     """The cache's batches with the image tokens and RGB targets recomputed from raw frames in each step."""
 
-    def __init__(self, trainer: Trainer, raw: Path, device: torch.device, dtype: torch.dtype):
+    def __init__(self, trainer: Trainer, raw: Path, device: torch.device, dtype: torch.dtype,
+                 encoder: str = ONLINE_VIT):
         self.cache, self.index, self.trainer = trainer.caches[0], trainer.index, trainer
-        self.encoder = load_image_encoder("vit_base_patch16_224.mae", random=True, device=device, dtype=dtype)
+        self.encoder = load_image_encoder(encoder, random=True, device=device, dtype=dtype)
         e = self.cache.episodes
         self.raw = {}
         for ep, (f, key) in enumerate(zip(e["source_file"], e["demo_key"])):
@@ -172,10 +174,11 @@ def step_gflop_per_sample(trainer: Trainer, batch_size: int) -> float:
     return total / batch_size / 1e9
 
 
-def training_rates(trainer: Trainer, raw: Path, args) -> dict:
-    """Samples/s from the cache and with online encoding, and what FLOP counts predict for their ratio."""
+def training_rates(trainer: Trainer, raw: Path, args, encoder: str = ONLINE_VIT) -> dict:
+    """Samples/s from the cache and with online encoding by `encoder`, and what FLOP counts predict for their
+    ratio."""
     dtype = torch.bfloat16 if trainer.bf16 else torch.float32
-    online = OnlineBatches(trainer, raw, trainer.device, dtype)
+    online = OnlineBatches(trainer, raw, trainer.device, dtype, encoder)
     feeds = {"cache": micro_batches(trainer.order, 0, 0, args.workers, trainer.device.type == "cuda"),
              "online": online}
     seconds = step_times(trainer, feeds, args.steps)
