@@ -10,7 +10,7 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint cache inspect train pretrain finetune eval params demo bench
+.PHONY: install test lint cache inspect train pretrain finetune eval params demo bench gpu-check
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -135,3 +135,8 @@ bench:
 	$(PYTHON) bench/eval_throughput.py
 	$(PYTHON) bench/decode.py
 	$(PYTHON) bench/cache_format.py $(if $(BENCH_FRAMES),--frames $(BENCH_FRAMES))
+
+# Every stage on one GPU against its baselines, under 8 minutes (docs/GPU_RESULTS.md); GPU_CHECK_FLAGS="--cpu" or
+# "--parts smoke_compile --out FILE".
+gpu-check:
+	$(PYTHON) bench/gpu_check.py $(GPU_CHECK_FLAGS)
