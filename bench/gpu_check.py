@@ -202,7 +202,8 @@ class Check:
 
     def bench(self) -> SimpleNamespace:
         """The training benchmarks' cache (stage one with a 0-block ViT of ViT-B/16's width, train_throughput's)
-        and a trainer of the preset's network on it, made once (a failure is kept: not retried by each part)."""
+        and a trainer of the preset's network on it, made once: a failure fails the first part that asks, and
+        the later ones skip (not retried by each)."""
         if self._bench is None:
             try:
                 s, work = self.sizes, self.work / "bench"
@@ -213,6 +214,7 @@ class Check:
                 self._bench = SimpleNamespace(trainer=Trainer(cfg), cache=cache, raw=work / "raw")
             except Exception as e:
                 self._bench = e
+                raise
         if isinstance(self._bench, Exception):
             raise Skipped(f"the benchmarks' cache and trainer could not be made: {self._bench!r}")
         return self._bench
@@ -502,15 +504,20 @@ def bench_sampler(c: Check) -> dict:
     torch.manual_seed(0)
     base = WorldDiT(cfg).eval()
     rows = []
-    with torch.inference_mode():
-        for dtype in s.sampler_dtypes:
-            net = copy.deepcopy(base).to(c.device, DTYPES[dtype])
-            for batch in (1, 16):
-                obs = make_obs(cfg, batch, c.device, DTYPES[dtype])
-                cached = chunk_latency(net, obs, True, s.sampler_reps)
-                full = chunk_latency(net, obs, False, s.sampler_reps)
-                rows.append({"dtype": dtype, "batch": batch, "cached_ms": round(1e3 * cached, 2),
-                             "full_ms": round(1e3 * full, 2), "speedup": round(full / cached, 2)})
+    precision = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("highest")  # fp32 as evaluation runs it (training's trainer allows TF32)
+    try:
+        with torch.inference_mode():
+            for dtype in s.sampler_dtypes:
+                net = copy.deepcopy(base).to(c.device, DTYPES[dtype])
+                for batch in (1, 16):
+                    obs = make_obs(cfg, batch, c.device, DTYPES[dtype])
+                    cached = chunk_latency(net, obs, True, s.sampler_reps)
+                    full = chunk_latency(net, obs, False, s.sampler_reps)
+                    rows.append({"dtype": dtype, "batch": batch, "cached_ms": round(1e3 * cached, 2),
+                                 "full_ms": round(1e3 * full, 2), "speedup": round(full / cached, 2)})
+    finally:
+        torch.set_float32_matmul_precision(precision)
     text = "; ".join(f"{r['dtype']} batch {r['batch']}: {r['cached_ms']:.1f} ms cached, {r['full_ms']:.1f} full "
                      f"({r['speedup']:.1f}x)" for r in rows)
     return {"rows": rows, "flow_steps": cfg.num_flow_steps,
