@@ -71,6 +71,7 @@ from training.order import DataOrder  # noqa: E402
 VIT_B16 = "vit_base_patch16_224.mae"
 SIM_SUITE = "libero_spatial"
 MIN_PART_S = 20  # a part is not started with less of the budget left
+HEADING = "### gpu_check: "  # the section's first line, naming the machine (an earlier section may be overwritten)
 # Dense bf16 peaks (TFLOP/s) by device-name substring, the first match counting: the MFU's denominator.
 PEAK_BF16_TFLOPS = (("H100 PCIe", 756.0), ("H100 NVL", 835.0), ("H100", 989.0), ("H200", 989.0),
                     ("A100", 312.0), ("L40S", 362.0))
@@ -653,7 +654,7 @@ def environment(device: torch.device) -> str:
 def write_rows(c: Check) -> None:
     """The section for docs/GPU_RESULTS.md (--out) and the RESULT rows (.jsonl beside it), as they stand."""
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    lines = [f"### {environment(c.device)}, {when}", "",
+    lines = [f"{HEADING}{environment(c.device)}, {when}", "",
              f"`{c.command}`: {time.monotonic() - c.start:.0f} s of a {c.budget_s:.0f} s budget", "",
              "| part | status | measured (against its baseline) | s |", "|---|---|---|---:|"]
     for r in c.results.values():
@@ -685,6 +686,9 @@ def main() -> int:
     named = None if args.parts is None else [n.strip() for n in args.parts.split(",") if n.strip()]
     parts = select(named)
     out = (args.out or default_out()).resolve()
+    if out.is_file() and not out.read_text().startswith(HEADING):
+        raise SystemExit(f"gpu_check: {out} is not an earlier gpu_check section and would be overwritten: choose "
+                         f"another --out (paste the section into docs/GPU_RESULTS.md)")
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="gpu_check_"))
     command = shlex.join(["python", "bench/gpu_check.py", *sys.argv[1:]])

@@ -113,3 +113,12 @@ def test_named_parts_bring_the_parts_they_need():
     assert [p.name for p in gpu_check.select(["bench_sampler"])] == ["bench_sampler"]
     with pytest.raises(SystemExit, match="unknown parts"):
         gpu_check.select(["bench_nothing"])
+
+
+def test_an_out_file_that_is_not_an_earlier_section_is_not_overwritten(tmp_path, monkeypatch):
+    page = tmp_path / "GPU_RESULTS.md"
+    page.write_text("# GPU results\n")
+    monkeypatch.setattr(sys, "argv", ["gpu_check.py", "--cpu", "--out", str(page)])
+    with pytest.raises(SystemExit, match="would be overwritten"):
+        gpu_check.main()
+    assert page.read_text() == "# GPU results\n"
