@@ -469,16 +469,20 @@ def bench_stall(c: Check) -> dict:
     if device.type == "cuda":  # on a CPU, "read and copy" is the read: no copy to measure
         loads["read_and_copy"] = partial(EpisodeFrames, trainer.index, device=device, workers=w, recycle=True)
         loads["pinned_side_stream"] = PinnedSideStream(trainer.index, device, w)
+    def step_done():  # the default stream only, where the step runs: the side stream's copies are not the step's
+        if device.type == "cuda":
+            torch.cuda.current_stream(device).synchronize()
+
     batches, times, buffers = feed(), {k: [] for k in loads}, {k: 0 for k in loads}
     for _ in range(s.stall_rounds):
         for name, load in loads.items():
             with BackgroundBuffers(load, groups) if load else contextlib.nullcontext() as bg:
                 trainer.train_step(batches)  # warm-up, and the background under way
                 for _ in range(s.stall_steps):
-                    sync(device)
+                    step_done()
                     start = time.perf_counter()
                     trainer.train_step(batches)
-                    sync(device)
+                    step_done()
                     times[name].append(time.perf_counter() - start)
             buffers[name] += bg.buffers if load else 0
     median = {k: float(np.median(v)) for k, v in times.items()}
