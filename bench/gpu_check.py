@@ -62,13 +62,14 @@ from train_throughput import BENCH_VIT, loader_rates, make_cache, training_rates
 
 from model.config import WorldDiTConfig  # noqa: E402
 from model.worlddit import WorldDiT  # noqa: E402
+from pipeline.encoders import IMAGE_ENCODER_DEFAULT  # noqa: E402
 from pipeline.synthetic import make_raw_suite  # noqa: E402
 from pipeline.tiny_encoders import TINY_VIT, save_tiny_encoders  # noqa: E402
 from training import TrainConfig, Trainer  # noqa: E402
 from training.loader import EpisodeFrames  # noqa: E402
 from training.order import DataOrder  # noqa: E402
 
-VIT_B16 = "vit_base_patch16_224.mae"
+VIT_B16 = IMAGE_ENCODER_DEFAULT  # the paper's frozen MAE ViT-B/16 (random weights here)
 SIM_SUITE = "libero_spatial"
 MIN_PART_S = 20  # a part is not started with less of the budget left
 HEADING = "### gpu_check: "  # the section's first line, naming the machine (an earlier section may be overwritten)

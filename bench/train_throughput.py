@@ -28,7 +28,7 @@ from timm.models.vision_transformer import VisionTransformer
 from torch.utils.flop_counter import FlopCounterMode
 
 from pipeline.build import CacheConfig, build_cache
-from pipeline.encoders import load_image_encoder
+from pipeline.encoders import IMAGE_ENCODER_DEFAULT, load_image_encoder
 from pipeline.sources.libero_hdf5 import LiberoFile
 from pipeline.preprocess import preprocess_frames, rgb_targets
 from pipeline.synthetic import make_raw_suite
@@ -39,7 +39,7 @@ from training.loader import EpisodeFrames, bytes_per_window, micro_batches
 from training.order import DataOrder
 
 BENCH_VIT = "vit_embed768_patch16_224"
-ONLINE_VIT = "vit_base_patch16_224.mae"  # the frozen encoder online encoding runs (random weights)
+ONLINE_VIT = IMAGE_ENCODER_DEFAULT  # the frozen encoder online encoding runs (random weights)
 MODES = ("window", "episode")
 generate_default_cfgs({BENCH_VIT: {"num_classes": 0, "input_size": (3, 224, 224)}})
 
