@@ -7,9 +7,9 @@ import numpy as np
 from common.errors import UserError
 
 from simulator.protocol import (
-    CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, IMAGE_CONVENTION, MAX_POLICY_STEPS, SETTLE_ACTION, SETTLE_STEPS,
+    CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, IMAGE_CONVENTION, SETTLE_ACTION, SETTLE_STEPS,
 )
-from simulator.tasks import TaskInfo, init_states, task_info
+from simulator.tasks import TaskInfo, init_states, suite_info, task_info
 
 
 def env_kwargs(task: TaskInfo, camera_size: int = CAMERA_SIZE, render: bool = True) -> dict:
@@ -64,7 +64,13 @@ class LiberoEnv:
     @property
     def max_steps(self) -> int:
         """Policy steps allowed per episode in this suite (settle steps not counted)."""
-        return MAX_POLICY_STEPS[self.suite]
+        return suite_info(self.suite).max_steps
+
+    def object_poses(self) -> dict[str, np.ndarray]:
+        """Every movable object's world pose, (7,) position then quaternion (w, x, y, z), by BDDL name."""
+        data, body = self.raw.sim.data, self.raw.obj_body_id
+        return {name: np.concatenate([data.body_xpos[body[name]], data.body_xquat[body[name]]])
+                for name in self.raw.objects_dict}
 
     @property
     def raw(self):
@@ -73,11 +79,24 @@ class LiberoEnv:
 
     def reset(self, init_index: int) -> dict:
         """Seed, rebuild, load init state `init_index`, settle; returns the observation the policy sees first."""
-        if not 0 <= init_index < len(self.init_states):
-            raise IndexError(f"init_index {init_index} outside 0..{len(self.init_states) - 1}")
         self._env.seed(ENV_SEED)
         self._env.reset()
         self._was_reset = True
+        return self._settle(init_index)
+
+    def resettle(self, init_index: int) -> dict:
+        """`reset(init_index)` without rebuilding the scene: MuJoCo's data cleared (its solver warm start
+        included), the init state loaded and settled. Only the physics is the protocol's (the same poses as
+        `reset` to rounding); the scene rebuild and the placement sampling that `reset` overwrites are skipped,
+        so settling many init states of one task costs little more than their physics (`simulator.fingerprint`)."""
+        if not self._was_reset:
+            return self.reset(init_index)
+        self.raw.sim.reset()
+        return self._settle(init_index)
+
+    def _settle(self, init_index: int) -> dict:
+        if not 0 <= init_index < len(self.init_states):
+            raise IndexError(f"init_index {init_index} outside 0..{len(self.init_states) - 1}")
         obs = self._env.set_init_state(self.init_states[init_index])
         for _ in range(SETTLE_STEPS):
             obs, _, _, _ = self._env.step(np.array(SETTLE_ACTION))
