@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cache_build import bare_encoder_fps
+from cache_build import BareEncoder
 from common.devices import resolve_device
 from pipeline.build import CacheConfig, build_cache
 from pipeline.encoders import resolve_dtype
@@ -75,7 +75,7 @@ def main() -> None:
                     for ep in hdf5.episodes()]
         sets = {name: write_lerobot_dataset(work / name.replace(" ", "_"), episodes, layout)
                 for name, layout in LAYOUTS.items()}
-        encoder_fps, _ = bare_encoder_fps(raw, args.encoder, args.batch_size, device, dtype)
+        encoder_fps = BareEncoder(raw, args.encoder, args.batch_size, device, dtype).fps()
         reading = {name: read_fps(root)[0] for name, root in sets.items()}
         builds = {} if args.no_build else {name: build_fps(src, work / f"cache_{i}", args, text)
                                            for i, (name, src) in enumerate({"libero hdf5": raw, **sets}.items())}
