@@ -20,7 +20,8 @@ runner = CliRunner()
 
 
 def tiny_checkpoint(root, encoders: dict, instructions: dict[str, str]):
-    """A random tiny policy saved by stage two's writer, naming the tiny encoders and a task -> instruction table."""
+    """A random tiny policy (its actions depend on the observations) saved by stage two's writer, naming the tiny
+    encoders and a task -> instruction table."""
     from model.config import WorldDiTConfig
     from model.io import save_policy
     from model.policy import WorldDiTPolicy
@@ -35,6 +36,9 @@ def tiny_checkpoint(root, encoders: dict, instructions: dict[str, str]):
     torch.manual_seed(0)
     policy = WorldDiTPolicy(WorldDiTConfig.tiny(token_dim=image.token_dim, text_dim=text.dim),
                             {"action": stats(7, 0.3), "state_ee": stats(6, 1.0), "state_gripper": stats(2, 0.04)})
+    with torch.no_grad():  # random everywhere, the zero-initialized output layers too: actions follow every input
+        for param in policy.parameters():
+            param.normal_(0.0, 0.1)
     identity = {"image": image.identity, "text": text.identity, "compute_dtype": "float32"}
     save_policy(policy, root, extra={"encoders": identity, "step": 3, "cache": {"instructions": instructions}})
     return root

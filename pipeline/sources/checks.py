@@ -48,10 +48,16 @@ def steps(value, where: str) -> int:
 
 def seconds(value, where: str, positive: bool = False) -> float:
     """A finite, non-negative (or positive) number of seconds."""
-    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value) or value < 0 or (
-            positive and value == 0):
-        raise refuse(where, f"{value!r}, expected a finite {'positive' if positive else 'non-negative'} number")
-    return float(value)
+    expected = f"{value!r}, expected a finite {'positive' if positive else 'non-negative'} number"
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise refuse(where, expected)
+    try:
+        value = float(value)
+    except OverflowError as e:  # an integer past float's range
+        raise refuse(where, expected) from e
+    if not math.isfinite(value) or value < 0 or (positive and value == 0):
+        raise refuse(where, expected)
+    return value
 
 
 def fps(value, where: str) -> float:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import struct
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -41,6 +42,7 @@ ACTION_KEYS = ("action", "actions")  # (7,)
 JOINT_KEYS = ("observation.states.joint_state",)  # (7,), in the sets converted with joint states kept
 IMAGE_CONVENTION = "opencv"  # upright: rotated 180 degrees from the simulator's renders by the RLDS export
 TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobot's own default: a frame further from its timestamp than this is an error
+IMAGE_FORMATS = ("PNG", "JPEG")  # what an "image" feature's bytes may be (the datasets library writes PNG)
 MAX_EPISODE_INDEX = 10**9
 
 
@@ -379,12 +381,15 @@ class LeRobotSource:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("error", Image.DecompressionBombWarning)
-                    width, height = Image.open(io.BytesIO(blob)).size  # the header only
-            except (OSError, ValueError, SyntaxError, Image.DecompressionBombWarning,
-                    Image.DecompressionBombError) as err:
+                    width, height = Image.open(io.BytesIO(blob), formats=IMAGE_FORMATS).size  # the header only
+            except (OSError, ValueError, SyntaxError, EOFError, struct.error, Image.DecompressionBombWarning,
+                    Image.DecompressionBombError) as err:  # what PIL raises for malformed headers
                 raise LeRobotFormatError(f"{here}: unreadable image ({_first_line(err)})") from err
             checks.frame((height, width), size, here)
-            image = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+            try:
+                image = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+            except cv2.error:
+                image = None
             if image is None:
                 raise LeRobotFormatError(f"{here}: unreadable image")
             checks.frame(image.shape, size, here)
@@ -413,7 +418,7 @@ class LeRobotSource:
                 if stream.codec_context.height and stream.codec_context.width:  # 0: known once decoded
                     checks.frame((stream.codec_context.height, stream.codec_context.width), size, where)
                 stream.thread_type = "AUTO"
-                if start > 0 and stream.time_base is None:
+                if start > 0 and not stream.time_base:
                     raise LeRobotFormatError(f"{path}: a video stream without a time base")
                 if start > 0:
                     container.seek(int(start / stream.time_base), stream=stream)  # the key frame before start
@@ -431,7 +436,9 @@ class LeRobotSource:
                     checks.frame((frame.height, frame.width), size, f"{where}: video frame {len(times)}")
                     frames[len(times)] = frame.to_ndarray(format="rgb24")
                     times.append(t)
-        except (av.FFmpegError, OSError) as err:
+        except LeRobotFormatError:
+            raise
+        except (av.FFmpegError, OSError, ValueError) as err:  # PyAV's errors, and pixel formats it cannot convert
             raise LeRobotFormatError(f"{path}: cannot be decoded ({_first_line(err)})") from err
         if len(times) != len(want):
             raise LeRobotFormatError(f"{where}: {len(times)} video frames {_span(start, stop)}, but {len(want)} rows "

@@ -113,25 +113,25 @@ class LiberoFile:
         self.instruction, self.instruction_from = self._instruction(), "problem_info"
         self.image_convention = self._require_attr("macros_image_convention")
         if self.image_convention not in ("opengl", "opencv"):
-            raise self._error("")("macros_image_convention", f"unknown convention {self.image_convention!r}")
+            raise self._error("data")("macros_image_convention", f"unknown convention {self.image_convention!r}")
 
     @property
     def task_name(self) -> str:
         return task_name(self.path.name)
 
-    def _where(self, demo: str, key: str) -> str:
-        return f"{self.path}: " + "/".join(p for p in ("data", demo, key) if p)
+    def _where(self, path: str) -> str:
+        return f"{self.path}: {path}"
 
-    def _error(self, demo: str):
-        """A function (key, what) -> LiberoFormatError naming this file, the demo and the key."""
-        return lambda key, what: LiberoFormatError(f"{self._where(demo, key)}: {what}")
+    def _error(self, parent: str):
+        """A function (key, what) -> LiberoFormatError naming this file and parent/key, the place in it."""
+        return lambda key, what: LiberoFormatError(f"{self._where('/'.join(p for p in (parent, key) if p))}: {what}")
 
     def _require_attr(self, name: str):
         if name not in self.attrs:
-            raise self._error("")(f"attrs[{name!r}]", "missing attribute")
+            raise self._error("data")(f"attrs[{name!r}]", "missing attribute")
         value = self.attrs[name]
         if not isinstance(value, str):
-            raise self._error("")(f"attrs[{name!r}]", f"{value!r}, expected a string")
+            raise self._error("data")(f"attrs[{name!r}]", f"{value!r}, expected a string")
         return value
 
     def _instruction(self) -> str:
@@ -139,10 +139,10 @@ class LiberoFile:
         try:
             instruction = json.loads(raw)["language_instruction"]
         except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise self._error("")("attrs['problem_info']", f"no language_instruction in {raw[:200]!r}") from e
+            raise self._error("data")("attrs['problem_info']", f"no language_instruction in {raw[:200]!r}") from e
         words = instruction if isinstance(instruction, list) else [instruction]
         if not words or not all(isinstance(w, str) for w in words) or not " ".join(words).strip():
-            raise self._error("")("attrs['problem_info']", f"language_instruction {instruction!r}, expected text")
+            raise self._error("data")("attrs['problem_info']", f"language_instruction {instruction!r}, expected text")
         return " ".join(words)
 
     def length(self, demo: str) -> int:
@@ -158,7 +158,7 @@ class LiberoFile:
         """Read and validate one demo (`keys`: only these DemoArrays fields, the others None). Every array's
         declared shape, dtype and layout is checked, for all of the demo's arrays, before any is read."""
         wanted = tuple(keys or ARRAY_PATHS)
-        where = {name: self._where(demo, ARRAY_PATHS[name]) for name in wanted}
+        where = {name: self._where(f"data/{demo}/{ARRAY_PATHS[name]}") for name in wanted}
         with self._open(demo) as f:
             datasets, _ = self._declared(f, demo, tuple(ARRAY_PATHS))
             out = {}
@@ -167,28 +167,33 @@ class LiberoFile:
                     out[name] = datasets[name][()]
                 except OSError as e:
                     raise LiberoFormatError(f"{where[name]}: read failed, file truncated or corrupt ({e})") from e
-        return checks.demo(out, where, self._where(demo, ""))
+        return checks.demo(out, where, self._where(f"data/{demo}"))
 
     def _open(self, demo: str) -> h5py.File:
         try:
             return h5py.File(self.path, "r")
         except OSError as e:
-            raise self._error(demo)("", f"read failed, file truncated or corrupt ({e})") from e
+            raise self._error(f"data/{demo}")("", f"read failed, file truncated or corrupt ({e})") from e
 
     def _declared(self, f: h5py.File, demo: str, names: tuple[str, ...]) -> tuple[dict, int]:
         """({name: dataset}, steps) of a demo's arrays, every one checked as declared: a dataset of this file
         (no external link, external storage or virtual layout), its dtype, shape, and stored bytes."""
-        error = self._error(demo)
-        if _node(f, ("data",), self._error(""), h5py.Group).get(demo, getlink=True) is None:
-            raise error("", "missing demo group")
-        group = _node(f, ("data", demo), self._error(""), h5py.Group)
+        data = _node(f, ("data",), self._error(""), h5py.Group)
+        if data.get(demo, getlink=True) is None:
+            raise self._error(f"data/{demo}")("", "missing demo group")
+        group = _node(data, (demo,), self._error("data"), h5py.Group)
         datasets, shapes, where = {}, {}, {}
         for name in names:
-            ds = datasets[name] = _node(group, tuple(ARRAY_PATHS[name].split("/")), error, h5py.Dataset)
-            where[name] = self._where(demo, ARRAY_PATHS[name])
-            checks.dtype(ds.dtype, name, where[name])
+            ds = datasets[name] = _node(group, tuple(ARRAY_PATHS[name].split("/")), self._error(f"data/{demo}"),
+                                        h5py.Dataset)
+            where[name] = self._where(f"data/{demo}/{ARRAY_PATHS[name]}")
+            try:
+                stored = ds.dtype
+            except TypeError as e:  # an HDF5 type with no numpy equivalent
+                raise LiberoFormatError(f"{where[name]}: {e}") from e
+            checks.dtype(stored, name, where[name])
             shapes[name] = ds.shape
-        length = checks.declared(shapes, where, self._where(demo, ""))
+        length = checks.declared(shapes, where, self._where(f"data/{demo}"))
         for name, ds in datasets.items():
             checks.expansion(ds.size * ds.dtype.itemsize, ds.id.get_storage_size(), where[name])
         return datasets, length

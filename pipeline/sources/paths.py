@@ -14,6 +14,7 @@ from pathlib import Path, PurePosixPath
 from pipeline.sources.checks import refuse
 
 MAX_WIDTH = 20  # the widest integer field a template may ask for ({episode_index:06d} is 6)
+MAX_NAME_BYTES = 255  # one path component, as most file systems allow
 _INTEGER_SPEC = re.compile(r"^0?(\d{1,2})?d?$")
 
 
@@ -49,4 +50,6 @@ def inside(root: Path, relative: str, where: str) -> Path:
     if not relative or "\0" in relative or "\\" in relative or path.is_absolute() or ".." in path.parts:
         raise refuse(where, f"path {relative!r} leaves the dataset root {root} (absolute, or with '..'); paths a "
                             f"dataset names must stay inside it")
+    if any(len(part.encode()) > MAX_NAME_BYTES for part in path.parts):
+        raise refuse(where, f"path {relative[:80]!r}...: a name longer than {MAX_NAME_BYTES} bytes")
     return Path(root) / path
