@@ -452,6 +452,20 @@ def export_lerobot(
                                    text_encoder=text_encoder)))
 
 
+@app.command("lerobot-libero-config")
+def lerobot_libero_config(
+    out: Path = typer.Argument(..., help="Folder for config.yaml and init_states/: run LeRobot with "
+                               "LIBERO_CONFIG_PATH=OUT."),
+    suites: Optional[str] = typer.Option(None, help="Comma-separated suites (default: the five)."),
+) -> None:
+    """The init states as LeRobot's LIBERO environment loads them (`.pruned_init`), and a LIBERO config pointing
+    at them: lerobot-eval runs on this project's simulator package unpatched (docs/LEROBOT.md)."""
+    from evaluation.lerobot_libero import write_libero_config
+
+    names = None if suites is None else [s for s in suites.split(",") if s]
+    typer.echo(write_libero_config(out, **_given(suites=names)))
+
+
 # ---- the embedded demo: `demo-data`, `demo-frames` -------------------------------------------------------
 # Options both demo commands take (one definition each; the values' defaults are the configs').
 _DEMO_SUITE = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite.")
