@@ -126,6 +126,16 @@ def _choice(values):
     return check
 
 
+def _shard(value: Optional[str]) -> Optional[tuple[int, int]]:
+    """Option callback: 'I/N', a job's share of an evaluation, I counting from 0 (None: unsharded)."""
+    if value is None:
+        return None
+    index, sep, count = value.partition("/")
+    if not (sep and index.isdigit() and count.isdigit() and int(index) < int(count)):
+        raise typer.BadParameter(f"{value!r}: expected I/N with 0 <= I < N, e.g. 0/4 (I counts from 0)")
+    return int(index), int(count)
+
+
 def _fraction(value: Optional[float]) -> Optional[float]:
     """Option callback: a fraction in [0, 1) (None: the config's default)."""
     if value is not None and not 0.0 <= value < 1.0:
@@ -398,14 +408,48 @@ def eval_(
                                                  "moved since training (its recorded checksum is checked)."),
     text_encoder: Optional[str] = typer.Option(None, help="The checkpoint's text encoder (save_pretrained dir), "
                                                "if it moved since training (checksum checked)."),
+    seed: Optional[int] = typer.Option(None, help="Seed of the sampler's noise; each episode draws its own from "
+                                       "(seed, task, init state) (default 0)."),
+    shard: Optional[str] = typer.Option(None, callback=_shard, help="I/N: run this job's 1/N of the (task, init "
+                                        "state) episodes, I from 0 (one job per machine); `worlddit eval-merge` "
+                                        "joins the N folders."),
+    allow_sim_drift: bool = typer.Option(False, help="Run even when the installed simulator does not reproduce "
+                                         "LIBERO's init states; recorded in the summary."),
 ) -> None:
-    """Stage three: closed-loop LIBERO rollouts, success per task and suite mean (torchrun splits episodes)."""
+    """Stage three: closed-loop LIBERO rollouts, success per task and suite mean with 95% intervals (torchrun
+    splits episodes across GPUs, --shard across machines)."""
     from evaluation.runner import EvalConfig, evaluate
 
-    evaluate(EvalConfig(checkpoint=checkpoint, suite=suite, out=out, video=video, mcap=mcap, resume=resume, **_given(
+    evaluate(EvalConfig(checkpoint=checkpoint, suite=suite, out=out, video=video, mcap=mcap, resume=resume,
+                        allow_sim_drift=allow_sim_drift, **_given(
         tasks=_ints(tasks), episodes_per_task=episodes_per_task, first_init=first_init, num_envs=num_envs,
         max_steps=max_steps, device=device, ensemble_k=ensemble_k, image_weights=image_weights,
-        text_encoder=text_encoder)))
+        text_encoder=text_encoder, seed=seed, shard_index=shard and shard[0], shard_count=shard and shard[1])))
+
+
+@app.command("eval-merge")
+def eval_merge(
+    shards: List[Path] = typer.Argument(..., help="The --out folders of the N jobs of `eval --shard I/N`."),
+    out: Path = typer.Option(..., help="Output directory: the results.jsonl, eval_config.json and summary.json one "
+                             "unsharded run would have written."),
+) -> None:
+    """Join the shards of one evaluation (refused: other checkpoints or settings, missing or overlapping episodes)."""
+    from evaluation.merge import merge_shards
+
+    merge_shards(shards, out)
+
+
+@app.command("compare")
+def compare_(
+    result_a: Path = typer.Argument(..., help="An eval --out folder (or its summary.json)."),
+    result_b: Path = typer.Argument(..., help="Another, of the same suite."),
+) -> None:
+    """B against A per task and in all: the difference in points, Fisher's exact test, and whether it is beyond
+    noise."""
+    from evaluation.compare import compare, format_comparison, load_summary
+
+    typer.echo(format_comparison(compare(load_summary(result_a), load_summary(result_b)), str(result_a),
+                                 str(result_b)))
 
 
 @app.command("select")
@@ -424,6 +468,7 @@ def select_(
     device: Optional[str] = typer.Option(None, callback=_device, help=f"{DEVICE_NAMES} (torchrun: cuda:LOCAL_RANK)."),
     resume: bool = typer.Option(False, help="Continue the selection in --out where it stopped."),
     ensemble_k: Optional[float] = typer.Option(None, help="Temporal ensembling weights exp(-k i)."),
+    seed: Optional[int] = typer.Option(None, help="Seed of the sampler's noise (as in eval; default 0)."),
 ) -> None:
     """Stage three with the paper's checkpoint selection: successive halving among checkpoints on the first init
     states, then the chosen one on the rest; reports the held-out rate and the paper's aggregate."""
@@ -432,7 +477,7 @@ def select_(
     select(SelectionConfig(checkpoints=checkpoints, suite=suite, out=out, tasks=_ints(tasks), resume=resume,
                            **_given(selection_init_states=selection_init_states, num_envs=num_envs,
                                     held_out_init_states=held_out_init_states, max_steps=max_steps,
-                                    device=device, ensemble_k=ensemble_k)))
+                                    device=device, ensemble_k=ensemble_k, seed=seed)))
 
 
 @app.command("export-lerobot")

@@ -25,8 +25,11 @@ _HISTORY_KEYS = (*CAMERAS, *STATES)  # the per-step inputs kept for the last C s
 
 
 class _Episode:
-    def __init__(self, text_embeds: torch.Tensor, context_steps: int, ensemble_k: float):
+    def __init__(self, text_embeds: torch.Tensor, context_steps: int, ensemble_k: float, seed: int):
         self.text_embeds = text_embeds
+        # Its own sampler noise, drawn on the CPU: the episode samples the same chunks whatever it is batched
+        # with, and on any device.
+        self.generator = torch.Generator().manual_seed(seed)
         self.history = {key: deque(maxlen=context_steps) for key in _HISTORY_KEYS}
         self.ensembler = TemporalEnsembler(ensemble_k)
         self.step = 0
@@ -55,14 +58,18 @@ class Agent:
             raise ConfigError(f"policy horizon {policy.config.horizon} < {EXECUTED_ACTIONS} executed actions")
         self.policy, self.image_encoder, self.text_encoder = policy, image_encoder, text_encoder
         self.device, self.ensemble_k, self.image_convention = torch.device(device), ensemble_k, image_convention
-        self.generator = torch.Generator(self.device).manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)  # episodes started without a seed draw theirs here
         self._text: dict[str, torch.Tensor] = {}
         self._episodes: dict[int, _Episode] = {}
 
-    def start(self, slot: int, instruction: str) -> None:
+    def start(self, slot: int, instruction: str, seed: Optional[int] = None) -> None:
+        """A new episode in `slot`; `seed` seeds its sampler noise (the evaluator passes `Episode.seed`)."""
         if instruction not in self._text:
             self._text[instruction] = self.text_encoder.encode([instruction])[0].to(self.device)
-        self._episodes[slot] = _Episode(self._text[instruction], self.policy.config.context_steps, self.ensemble_k)
+        if seed is None:
+            seed = int(torch.randint(2**62, (), generator=self.generator))
+        self._episodes[slot] = _Episode(self._text[instruction], self.policy.config.context_steps, self.ensemble_k,
+                                        seed)
 
     @torch.inference_mode()
     def observe(self, observations: dict[int, Observation]) -> None:
@@ -99,5 +106,7 @@ class Agent:
         episodes = [self._episodes[s] for s in slots]
         obs = {key: torch.stack([torch.stack(list(e.history[key])) for e in episodes]) for key in _HISTORY_KEYS}
         obs[TEXT_EMBEDS] = torch.stack([e.text_embeds for e in episodes])
-        chunks = self.policy.predict_action_chunk(obs, generator=self.generator)  # the checkpoint's flow steps
+        shape = (self.policy.config.horizon, self.policy.config.action_dim)
+        noise = torch.stack([torch.randn(shape, generator=e.generator) for e in episodes])
+        chunks = self.policy.predict_action_chunk(obs, noise=noise)  # the checkpoint's flow steps
         return chunks.float().cpu().numpy()

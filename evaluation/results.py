@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
+
+from evaluation.stats import wilson_interval
+
+RESULTS, SUMMARY, SETTINGS = "results.jsonl", "summary.json", "eval_config.json"  # the files of an eval folder
 
 
 @dataclass(frozen=True)
@@ -27,6 +32,12 @@ class Episode:
         """File name stem of this episode's video / MCAP."""
         return f"{self.suite}_task{self.task:02d}_init{self.init_index:02d}"
 
+    def seed(self, run_seed: int) -> int:
+        """The seed of this episode's sampler noise: a function of the run's seed and the episode alone, so the
+        environment, batch, rank or shard it runs in does not change it."""
+        digest = hashlib.sha256(f"{run_seed}/{self.suite}/{self.task}/{self.init_index}".encode()).digest()
+        return int.from_bytes(digest[:8], "little") >> 1  # torch seeds are below 2**64
+
 
 @dataclass(frozen=True)
 class EpisodeResult:
@@ -38,15 +49,17 @@ class EpisodeResult:
     steps: int  # policy steps executed (settle steps not counted)
     seconds: float  # wall clock, reset included
     error: Optional[str] = None  # worker crash or simulator fault: a failure until --resume reruns it
+    actions: Optional[str] = None  # sha256 (16 hex digits) of the executed actions as float32: same hash, same run
 
     @property
     def key(self) -> tuple[str, int, int]:
         return (self.suite, self.task, self.init_index)
 
     @classmethod
-    def of(cls, episode: Episode, success: bool, steps: int, seconds: float, error: Optional[str] = None):
+    def of(cls, episode: Episode, success: bool, steps: int, seconds: float, error: Optional[str] = None,
+           actions: Optional[str] = None):
         return cls(episode.suite, episode.task, episode.task_name, episode.init_index, bool(success and error is None),
-                   int(steps), round(float(seconds), 3), error)
+                   int(steps), round(float(seconds), 3), error, actions)
 
 
 def plan_episodes(suite: str, tasks, first_init: int, count: int) -> list[Episode]:
@@ -107,7 +120,9 @@ def _ends_with_newline(path: Path) -> bool:
 
 
 def summarize(plan: list[Episode], results: list[EpisodeResult]) -> dict:
-    """Success per task and the suite mean (mean of the per-task rates) over the planned episodes."""
+    """Success per task and the suite mean (mean of the per-task rates) over the planned episodes, each rate with
+    its Wilson 95% interval ("wilson95"); the suite's interval is that of all its episodes pooled, the rate the
+    mean equals when every task has the same number of episodes, as the protocol's have."""
     planned = {e.key: e for e in plan}
     done = [r for r in results if r.key in planned]
     per_task = {}
@@ -121,30 +136,39 @@ def summarize(plan: list[Episode], results: list[EpisodeResult]) -> dict:
         row["errors"] += r.error is not None
     for row in per_task.values():
         row["success_rate"] = row["successes"] / row["episodes"] if row["episodes"] else None
+        row["wilson95"] = wilson_interval(row["successes"], row["episodes"])
     rates = [row["success_rate"] for row in per_task.values() if row["success_rate"] is not None]
+    successes = sum(r.success for r in done)
     return {
         "suite": plan[0].suite if plan else None,
         "planned": len(plan),
         "episodes": len(done),
         "complete": len(done) == len(plan),
-        "successes": sum(r.success for r in done),
+        "successes": successes,
         "errors": sum(r.error is not None for r in done),
         "mean_success_rate": sum(rates) / len(rates) if rates else None,
+        "wilson95": wilson_interval(successes, len(done)),
         "tasks": sorted(per_task.values(), key=lambda row: row["task"]),
     }
 
 
-def format_table(summary: dict) -> str:
-    def pct(rate):
-        return "   -  " if rate is None else f"{100 * rate:5.1f}%"
+def format_rate(rate: Optional[float], interval: Optional[tuple[float, float]]) -> str:
+    """'70.0% [39.7, 89.2]': a rate in percent with its 95% interval."""
+    if rate is None:
+        return "-"
+    return f"{100 * rate:5.1f}% [{100 * interval[0]:4.1f}, {100 * interval[1]:5.1f}]"
 
-    lines = [f"{'task':>4}  {'success':>7}  {'done':>9}  {'errors':>6}  name", "-" * 72]
+
+def format_table(summary: dict) -> str:
+    lines = [f"{'task':>4}  {'success [95% interval]':<22}  {'done':>9}  {'errors':>6}  name", "-" * 88]
     for row in summary["tasks"]:
-        lines.append(f"{row['task']:>4}  {pct(row['success_rate']):>7}  {row['episodes']:>4}/{row['planned']:<4}  "
-                     f"{row['errors']:>6}  {row['task_name']}")
-    lines += ["-" * 72, f"{summary['suite']}: mean success {pct(summary['mean_success_rate']).strip()} over "
-                        f"{len(summary['tasks'])} tasks, {summary['episodes']}/{summary['planned']} episodes, "
-                        f"{summary['errors']} errors"]
+        lines.append(f"{row['task']:>4}  {format_rate(row['success_rate'], row['wilson95']):<22}  "
+                     f"{row['episodes']:>4}/{row['planned']:<4}  {row['errors']:>6}  {row['task_name']}")
+    pooled = "" if summary["wilson95"] is None else \
+        f" (95% interval {100 * summary['wilson95'][0]:.1f}..{100 * summary['wilson95'][1]:.1f}%)"
+    mean = "-" if summary["mean_success_rate"] is None else f"{100 * summary['mean_success_rate']:.1f}%"
+    lines += ["-" * 88, f"{summary['suite']}: mean success {mean}{pooled} over {len(summary['tasks'])} tasks, "
+                        f"{summary['episodes']}/{summary['planned']} episodes, {summary['errors']} errors"]
     if summary["errors"]:
         lines.append(f"{summary['errors']} episodes ended in an error and count as failures; --resume runs them again")
     return "\n".join(lines)

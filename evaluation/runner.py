@@ -6,6 +6,7 @@ from a config: the episode plan and its split across torchrun ranks, checkpoint 
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections import deque
 from datetime import timedelta
@@ -13,6 +14,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional
 
+import numpy as np
 import torch
 
 from common.distributed import Dist
@@ -21,13 +23,16 @@ from common.files import atomic_write_json, sha256_file
 from common.records import refuse_other_settings
 from evaluation.agent import Agent
 from evaluation.recording import open_recorders
-from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
+from evaluation.results import (RESULTS, SETTINGS, SUMMARY, Episode, EpisodeResult, ResultsLog, format_table,
+                                plan_episodes, shard, summarize)
 from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
 from model.io import WEIGHTS, load_policy
 from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, MAX_POLICY_STEPS, SUITES
 
-# Settings that change what an episode's result means: a resumed run must use the same ones.
-_RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k")
+# Settings that change what an episode's result means, or which episodes a folder holds: a resumed run must use
+# the same ones, and so must the shards `eval-merge` joins (with the plan's own settings, PLAN_KEYS).
+RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k", "seed", "shard_index", "shard_count")
+PLAN_KEYS = ("tasks", "first_init", "episodes_per_task")
 
 
 @dataclass
@@ -49,6 +54,10 @@ class EvalConfig:
     ensemble_k: float = ENSEMBLE_K  # temporal ensembling weights exp(-k i)
     image_weights: Optional[Path] = None  # where the checkpoint's image-encoder weights file is now, if moved
     text_encoder: Optional[str] = None  # where its text encoder (save_pretrained dir or hub id) is now, if moved
+    seed: int = 0  # the sampler's noise: each episode draws from its own generator, seeded by (seed, episode)
+    shard_index: int = 0  # this job's share of the plan (`--shard I/N`): episodes I, I + N, I + 2N, ...
+    shard_count: int = 1  # N: jobs (machines) the plan is split across; `eval-merge` joins their folders
+    allow_sim_drift: bool = False  # run even when the installed simulator does not reproduce LIBERO's init states
     reply_timeout_s: float = field(default=600.0, repr=False)  # a worker silent this long is replaced
 
 
@@ -59,6 +68,7 @@ class _Running:
     recorders: list
     steps: int = 0
     acting: bool = False  # False while its reset is outstanding
+    actions: "hashlib._Hash" = field(default_factory=hashlib.sha256)  # of the executed actions, float32
 
 
 class BrokenSetup(UserError, RuntimeError):
@@ -92,11 +102,12 @@ class _HoldErrors:
 def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps: int,
                  on_result: Callable[[EpisodeResult], None],
                  recorders_for: Callable[[Episode], list] = lambda episode: [],
-                 max_error_streak: Optional[int] = None) -> None:
+                 max_error_streak: Optional[int] = None, seed: int = 0) -> None:
     """Run every episode on the pool's environments. Each loop iteration steps all acting environments
     once (one batched encoder call, one batched policy call for those due to replan) and picks up the
-    environments whose reset finished meanwhile, so a slow reset does not stall the others.
-    `max_error_streak` errors in a row (default max(5, 2 x envs)) raise BrokenSetup."""
+    environments whose reset finished meanwhile, so a slow reset does not stall the others. Each episode's
+    sampler noise is seeded by `Episode.seed(seed)`, so which environment, batch or order it runs in does not
+    change it. `max_error_streak` errors in a row (default max(5, 2 x envs)) raise BrokenSetup."""
     queue, running = deque(episodes), {}
     report = _HoldErrors(on_result, max_error_streak or max(5, 2 * pool.size))
 
@@ -111,7 +122,8 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
         outcome = "error" if error else "success" if success else "failure"
         for recorder in run.recorders:
             recorder.finish(run.steps, obs, outcome)
-        report(EpisodeResult.of(run.episode, success, run.steps, time.perf_counter() - run.started, error))
+        report(EpisodeResult.of(run.episode, success, run.steps, time.perf_counter() - run.started, error,
+                                run.actions.hexdigest()[:16]))
         launch(slot)
 
     for slot in range(pool.size):
@@ -126,7 +138,7 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
                 finish(slot, None, False, error=payload)
             elif not run.acting:  # reset done: the policy's first observation
                 run.acting = True
-                agent.start(slot, run.episode.language)
+                agent.start(slot, run.episode.language, run.episode.seed(seed))
                 fresh[slot] = payload
             else:
                 obs, done = payload
@@ -137,17 +149,18 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
                     fresh[slot] = obs
         agent.observe(fresh)
         for slot, (action, chunk) in agent.act(list(fresh)).items():
-            for recorder in running[slot].recorders:
-                recorder.record(running[slot].steps, fresh[slot], action, chunk)
+            run = running[slot]
+            run.actions.update(np.asarray(action, np.float32).tobytes())
+            for recorder in run.recorders:
+                recorder.record(run.steps, fresh[slot], action, chunk)
             pool.send(slot, "step", action)
     report.flush()
 
 
 def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Optional[dict]:
-    """Evaluate a checkpoint; returns the summary on rank 0 (None on other ranks)."""
+    """Evaluate a checkpoint (this job's shard of the plan); returns the summary on rank 0 (None on other ranks)."""
     from common.devices import resolve_device
     from pipeline.encoders import load_encoders
-    from simulator import list_tasks
 
     dist = Dist.from_env()
     rank, world_size = dist.rank, dist.world
@@ -155,13 +168,13 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         torch.distributed.init_process_group("gloo", timeout=timedelta(hours=24))
     out = Path(config.out)
     settings = _settings(config)
-    plan = plan_episodes(config.suite, _select_tasks(list_tasks(config.suite), config.tasks),
-                         config.first_init, config.episodes_per_task)
-    log = ResultsLog(out / "results.jsonl")
+    plan = shard(plan_of(settings), config.shard_index, config.shard_count)
+    log = ResultsLog(out / RESULTS)
     _check_out_dir(out, log, settings, config.resume)
+    simulator = _check_simulator(config, plan, rank, world_size)
     _barrier(world_size)  # every rank has checked the directory before any rank writes to it
     if rank == 0:
-        atomic_write_json(out / "eval_config.json", settings)
+        atomic_write_json(out / SETTINGS, settings)
     finished = log.finished()
     todo = [e for e in shard(plan, rank, world_size) if e.key not in finished]
 
@@ -184,16 +197,46 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
                 progress.update(result)
 
             run_episodes(todo, agent, pool, settings["max_steps"], on_result,
-                         lambda episode: open_recorders(out, episode, config.video, config.mcap))
+                         lambda episode: open_recorders(out, episode, config.video, config.mcap), seed=config.seed)
     _barrier(world_size)
     if world_size > 1:
         torch.distributed.destroy_process_group()
     if rank != 0:
         return None
-    summary = summarize(plan, log.read())
-    atomic_write_json(out / "summary.json", summary)
+    summary = summarize(plan, log.read()) | {"simulator": simulator}
+    if config.shard_count > 1:
+        summary["shard"] = f"{config.shard_index}/{config.shard_count}"
+    atomic_write_json(out / SUMMARY, summary)
     print(format_table(summary))
     return summary
+
+
+def plan_of(settings: dict) -> list[Episode]:
+    """The whole plan of a run with these settings (`_settings`), before any split across jobs or ranks."""
+    from simulator import list_tasks
+
+    tasks = _select_tasks(list_tasks(settings["suite"]), settings["tasks"])
+    return plan_episodes(settings["suite"], tasks, settings["first_init"], settings["episodes_per_task"])
+
+
+def _check_simulator(config: EvalConfig, plan: list[Episode], rank: int, world_size: int) -> Optional[dict]:
+    """Rank 0 checks that the installed simulator settles the planned tasks' init states as LIBERO's were made
+    (simulator.fingerprint.precheck) and returns its record; a refusal is raised on every rank."""
+    from simulator import fingerprint
+
+    record = refusal = None
+    if rank == 0:
+        try:
+            record = fingerprint.precheck(config.suite, sorted({e.task for e in plan}), config.allow_sim_drift)
+        except UserError as e:
+            refusal = e
+    if world_size > 1:
+        box = [refusal]
+        torch.distributed.broadcast_object_list(box, src=0)
+        [refusal] = box
+    if refusal is not None:
+        raise refusal
+    return record
 
 
 def instructed_as_trained(episodes: list[Episode], meta: dict) -> list[Episode]:
@@ -217,6 +260,8 @@ def _settings(config: EvalConfig) -> dict:
         raise ConfigError(f"init states {config.first_init}..{last - 1} outside 0..{INIT_STATES_PER_TASK - 1}")
     if config.num_envs < 1 or (config.max_steps is not None and config.max_steps < 1):
         raise ConfigError("--num-envs and --max-steps must be >= 1")
+    if not 0 <= config.shard_index < config.shard_count:
+        raise ConfigError(f"--shard {config.shard_index}/{config.shard_count}: I counts from 0 to N - 1")
     settings = {k: v for k, v in asdict(config).items() if k != "reply_timeout_s"}
     settings["checkpoint"] = str(Path(config.checkpoint).resolve())
     settings["weights_sha256"] = sha256_file(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
@@ -236,13 +281,13 @@ def _select_tasks(tasks: list, indices: Optional[list[int]]) -> list:
 
 
 def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> None:
-    previous = out / "eval_config.json"
+    previous = out / SETTINGS
     if not resume:
         if log.read():
             raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
                               f"or choose another --out")
         return
-    refuse_other_settings(previous, settings, _RESUME_KEYS)
+    refuse_other_settings(previous, settings, RESUME_KEYS)
 
 
 def _barrier(world_size: int) -> None:

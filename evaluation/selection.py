@@ -21,8 +21,9 @@ from common.distributed import Dist
 from common.errors import ConfigError
 from common.files import atomic_write_json
 from common.records import refuse_other_settings
-from evaluation.results import ResultsLog
+from evaluation.results import EpisodeResult, ResultsLog, format_rate
 from evaluation.runner import EvalConfig, evaluate
+from evaluation.stats import wilson_interval
 from evaluation.workers import EnvFactory, SimulatorEnv
 from model.io import CHECKPOINTS, CONFIG
 from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK
@@ -31,7 +32,7 @@ SELECTION_INIT_STATES = 30  # per task: the paper's 300 of its 500 episodes on a
 STAGES, HELD_OUT, SETTINGS, REPORT = "selection", "held_out", "selection_config.json", "selection.json"
 # What fixes the meaning of a selection's results: a resumed one must agree on them.
 _RESUME_KEYS = ("candidates", "suite", "tasks", "selection_init_states", "held_out_init_states", "max_steps",
-                "ensemble_k")
+                "ensemble_k", "seed")
 
 
 @dataclass
@@ -47,6 +48,7 @@ class SelectionConfig:
     device: str = "auto"                      # common.devices: auto | cpu | cuda | cuda:N
     resume: bool = False                      # continue the selection in out
     ensemble_k: float = ENSEMBLE_K            # temporal ensembling weights exp(-k i)
+    seed: int = 0                             # the sampler's noise (evaluation.runner.EvalConfig.seed)
 
 
 def candidates(paths: list[Path]) -> list[Path]:
@@ -104,7 +106,8 @@ def select(config: SelectionConfig, env_factory: EnvFactory = SimulatorEnv) -> d
     for s, (first, count) in enumerate(blocks):
         played = {}
         for c in alive:
-            played[names[c]] = _run(config, c, out / STAGES / f"stage{s}" / names[c], first, count, env_factory)
+            played[names[c]] = _counts(_run(config, c, out / STAGES / f"stage{s}" / names[c], first, count,
+                                            env_factory))
             totals[c][0] += played[names[c]]["successes"]
             totals[c][1] += played[names[c]]["episodes"]
         keep = 1 if s == len(blocks) - 1 else math.ceil(len(alive) / 2)
@@ -113,13 +116,16 @@ def select(config: SelectionConfig, env_factory: EnvFactory = SimulatorEnv) -> d
                        "kept": [names[c] for c in alive]})
     [chosen] = alive
     first = config.selection_init_states
-    held = _run(config, chosen, out / HELD_OUT / names[chosen], first, settings["held_out_init_states"],
-                env_factory)
+    held_results = _run(config, chosen, out / HELD_OUT / names[chosen], first, settings["held_out_init_states"],
+                        env_factory)
+    held = _counts(held_results)
     picked = {"successes": totals[chosen][0], "episodes": totals[chosen][1]}
+    together = {k: picked[k] + held[k] for k in picked}
     report = {"suite": config.suite, "candidates": {names[c]: str(c) for c in ranked}, "stages": stages,
               "chosen": {"name": names[chosen], "checkpoint": str(chosen)}, "selection": picked,
-              "held_out": {k: held[k] for k in picked}, "held_out_rate": _rate(held),
-              "paper_aggregate": _rate({k: picked[k] + held[k] for k in picked})}
+              "held_out": held, "held_out_rate": _rate(held),
+              "held_out_wilson95": _interval(held), "held_out_tasks": _per_task(held_results),
+              "paper_aggregate": _rate(together), "paper_aggregate_wilson95": _interval(together)}
     if main:
         atomic_write_json(out / REPORT, report)
         print(format_report(report), flush=True)
@@ -128,8 +134,7 @@ def select(config: SelectionConfig, env_factory: EnvFactory = SimulatorEnv) -> d
 
 def format_report(report: dict) -> str:
     def pct(counts: dict) -> str:
-        rate = _rate(counts)
-        return f"{counts['successes']}/{counts['episodes']}" + ("" if rate is None else f" ({100 * rate:.1f}%)")
+        return f"{counts['successes']}/{counts['episodes']} ({format_rate(_rate(counts), _interval(counts))})"
 
     lines = [f"[select] {report['suite']}: {len(report['candidates'])} checkpoints, {len(report['stages'])} stages"]
     for s, stage in enumerate(report["stages"]):
@@ -141,23 +146,40 @@ def format_report(report: dict) -> str:
     lines += [f"[select] chosen {report['chosen']['name']} ({report['chosen']['checkpoint']})",
               f"[select] held-out success {pct(held)}; with its selection episodes (the paper's aggregate) "
               f"{pct(together)}"]
+    lines += [f"[select]   held-out task {row['task']:>2}: {pct(row)}  {row['task_name']}"
+              for row in report["held_out_tasks"]]
     return "\n".join(lines)
 
 
 def _run(config: SelectionConfig, checkpoint: Path, out: Path, first: int, count: int,
-         env_factory: EnvFactory) -> dict:
+         env_factory: EnvFactory) -> list[EpisodeResult]:
     """One checkpoint on init states first .. first + count - 1 of every task: an ordinary (resumable) eval.
-    Its counts come from the results file, which every torchrun rank has finished writing when eval returns."""
+    Its results come from the results file, which every torchrun rank has finished writing when eval returns."""
     evaluate(EvalConfig(checkpoint=checkpoint, suite=config.suite, out=out, tasks=config.tasks,
                         episodes_per_task=count, first_init=first, num_envs=config.num_envs,
                         max_steps=config.max_steps, device=config.device, resume=True,
-                        ensemble_k=config.ensemble_k), env_factory)
-    results = ResultsLog(out / "results.jsonl").read()
+                        ensemble_k=config.ensemble_k, seed=config.seed), env_factory)
+    return ResultsLog(out / "results.jsonl").read()
+
+
+def _counts(results: list[EpisodeResult]) -> dict:
     return {"successes": sum(r.success for r in results), "episodes": len(results)}
+
+
+def _per_task(results: list[EpisodeResult]) -> list[dict]:
+    tasks: dict[int, list[EpisodeResult]] = {}
+    for r in results:
+        tasks.setdefault(r.task, []).append(r)
+    rows = [{"task": t, "task_name": rs[0].task_name, **_counts(rs)} for t, rs in sorted(tasks.items())]
+    return [{**row, "success_rate": _rate(row), "wilson95": _interval(row)} for row in rows]
 
 
 def _rate(counts: dict) -> Optional[float]:
     return counts["successes"] / counts["episodes"] if counts["episodes"] else None
+
+
+def _interval(counts: dict) -> Optional[tuple[float, float]]:
+    return wilson_interval(counts["successes"], counts["episodes"])
 
 
 def _settings(config: SelectionConfig) -> dict:

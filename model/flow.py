@@ -71,14 +71,17 @@ def euler_sample(velocity: Velocity, x0: torch.Tensor, num_steps: int) -> torch.
 
 
 def sample_actions(net: WorldDiT, obs: dict[str, torch.Tensor], num_steps: int,
-                   generator: Optional[torch.Generator] = None, use_cache: bool = True) -> torch.Tensor:
+                   generator: Optional[torch.Generator] = None, use_cache: bool = True,
+                   noise: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Normalized action chunk (B, H, 7) from x_0 ~ N(0, I); action path only (no RGB tokens or head).
     The encoders run once per control step. use_cache: the context K/V, and the time conditioning of the whole
     schedule, are computed once and reused by every Euler step; False runs the DiT over the whole sequence
-    each step (the reference the cache is tested against)."""
+    each step (the reference the cache is tested against). noise: x_0 (B, H, 7) itself, drawn by the caller
+    (the evaluator draws each row from its own episode's generator), instead of from `generator`."""
     like = obs[STATE_EE]
     batch = like.shape[0]
-    x0 = draw(torch.randn, (batch, net.config.horizon, net.config.action_dim), like, generator)
+    x0 = noise.to(like) if noise is not None else draw(
+        torch.randn, (batch, net.config.horizon, net.config.action_dim), like, generator)
     taus = euler_taus(num_steps, like)
     context = net.context_tokens(obs)
     if use_cache:

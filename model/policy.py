@@ -80,7 +80,10 @@ class WorldDiTPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict[str, torch.Tensor], num_steps: Optional[int] = None,
-                             generator: Optional[torch.Generator] = None) -> torch.Tensor:
-        """Raw obs -> raw action chunk (B, H, 7), float32, via the context-cached Euler sampler."""
-        x = sample_actions(self.net, self.normalize_obs(obs), num_steps or self.config.num_flow_steps, generator)
+                             generator: Optional[torch.Generator] = None,
+                             noise: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Raw obs -> raw action chunk (B, H, 7), float32, via the context-cached Euler sampler (from `noise`,
+        the normalized x_0 (B, H, 7), when given)."""
+        x = sample_actions(self.net, self.normalize_obs(obs), num_steps or self.config.num_flow_steps, generator,
+                           noise=noise)
         return self.normalizers["action"].inverse(x)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -250,3 +251,79 @@ def test_torchrun_ranks_split_the_episodes_and_rank_0_summarizes(checkpoint, tmp
     assert {line["init_index"]: line["steps"] for line in lines} == {i: 1 + i for i in range(5)}
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["complete"] and summary["mean_success_rate"] == 1.0
+
+
+# ---- the simulator check before the first episode -------------------------------------------------------
+def test_the_simulator_is_checked_once_before_any_episode_and_recorded(checkpoint, tmp_path, monkeypatch):
+    from common.errors import UserError
+    from simulator import fingerprint
+
+    calls = []
+
+    def precheck(suite, tasks, allow_drift):
+        calls.append((suite, tasks, allow_drift))
+        return {"versions": {"mujoco": "test"}, "allowed_drift": allow_drift}
+
+    monkeypatch.setattr(fingerprint, "precheck", precheck)
+    summary = evaluate(_config(checkpoint, tmp_path / "run", episodes_per_task=2, allow_sim_drift=True),
+                       env_factory=InstantEnv)
+    assert calls == [(SUITE, [0], True)]
+    assert summary["simulator"] == {"versions": {"mujoco": "test"}, "allowed_drift": True}
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["simulator"] == summary["simulator"]
+
+    class Drift(UserError):
+        pass
+
+    def refuse(suite, tasks, allow_drift):
+        raise Drift(f"{suite} task {tasks[0]}: the bowl settles 6.2 cm from where LIBERO's init state holds it")
+
+    monkeypatch.setattr(fingerprint, "precheck", refuse)
+    with pytest.raises(Drift, match="task 0: the bowl"):
+        evaluate(_config(checkpoint, tmp_path / "refused", episodes_per_task=2), env_factory=InstantEnv)
+    assert not (tmp_path / "refused" / "results.jsonl").exists()  # refused before the first episode
+
+
+# ---- same inputs, same outcomes; shards merged = one run -------------------------------------------------
+REPRO_STEPS, REPRO_INITS = 4, 3  # two chunks per episode: the second depends on the simulated observations
+CHECKED = {"versions": {"mujoco": "as installed"}, "drift": []}
+
+
+def _unchecked(patch) -> None:
+    """The simulator check replaced by a fixed record: these tests are about the episodes (the check has its own
+    tests), and the shards' records must then agree with the unsharded run's to the letter."""
+    from simulator import fingerprint
+
+    patch.setattr(fingerprint, "precheck", lambda suite, tasks, allow_drift: CHECKED)
+
+
+def _outcomes(out):
+    return [(r["task"], r["init_index"], r["success"], r["steps"], r["error"], r["actions"])
+            for r in _lines(out / "results.jsonl")]
+
+
+def test_same_inputs_same_episodes_on_one_or_two_environments_and_shards_merged_as_one_run(checkpoint, tmp_path,
+                                                                                             monkeypatch):
+    """One run on one environment; the same split in two shards, the first on two environments (batched and
+    interleaved otherwise), merged: every episode the same, success, steps and the hash of its actions."""
+    _unchecked(monkeypatch)
+    evaluate(_config(checkpoint, tmp_path / "one_run", max_steps=REPRO_STEPS, episodes_per_task=REPRO_INITS, seed=3))
+    reference = _outcomes(tmp_path / "one_run")
+    assert [o[1] for o in reference] == list(range(REPRO_INITS)) and all(o[4] is None for o in reference)
+    assert len({o[5] for o in reference}) == REPRO_INITS  # each episode its own noise, so its own actions
+
+    runner = CliRunner()
+    args = ["--suite", SUITE, "--tasks", "0", "--episodes-per-task", str(REPRO_INITS), "--max-steps",
+            str(REPRO_STEPS), "--device", "cpu", "--seed", "3"]
+    first = runner.invoke(app, ["eval", str(checkpoint), "--out", str(tmp_path / "s0"), "--shard", "0/2",
+                                "--num-envs", "2", *args])
+    assert first.exit_code == 0, first.output
+    assert [line["init_index"] for line in _lines(tmp_path / "s0" / "results.jsonl")] in ([0, 2], [2, 0])
+    assert json.loads((tmp_path / "s0" / "summary.json").read_text())["shard"] == "0/2"
+    evaluate(replace(_config(checkpoint, tmp_path / "s1", max_steps=REPRO_STEPS, episodes_per_task=REPRO_INITS,
+                             seed=3), shard_index=1, shard_count=2))
+    merged = runner.invoke(app, ["eval-merge", str(tmp_path / "s1"), str(tmp_path / "s0"), "--out",
+                                 str(tmp_path / "merged")])
+    assert merged.exit_code == 0, merged.output
+    assert _outcomes(tmp_path / "merged") == reference  # episode for episode, in plan order
+    assert (json.loads((tmp_path / "merged" / "summary.json").read_text())
+            == json.loads((tmp_path / "one_run" / "summary.json").read_text()))

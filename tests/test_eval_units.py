@@ -106,7 +106,7 @@ def test_results_log_appends_reads_back_and_survives_a_cut_line(tmp_path):
     lines = (tmp_path / "results.jsonl").read_text().splitlines()
     assert json.loads(lines[1]) == {"suite": "libero_spatial", "task": 0, "task_name": "t0", "init_index": 1,
                                     "success": False, "steps": 10, "seconds": 1.5,
-                                    "error": "worker process died (exit code 1)"}
+                                    "error": "worker process died (exit code 1)", "actions": None}
     with open(tmp_path / "results.jsonl", "a") as f:
         f.write('{"suite": "libero_spatial", "task": 0, "tas')  # a crash mid-write
     log = ResultsLog(tmp_path / "results.jsonl")
@@ -134,7 +134,8 @@ def test_summary_counts_errors_as_failures_and_averages_tasks():
 
 def test_out_dir_guard(tmp_path):
     log = ResultsLog(tmp_path / "results.jsonl")
-    settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01}
+    settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01, "seed": 0,
+                "shard_index": 0, "shard_count": 1}
     _check_out_dir(tmp_path, log, settings, resume=False)  # empty: fine
     log.append(_result(0, 0, True))
     with pytest.raises(ConfigError, match="--resume"):
@@ -150,11 +151,11 @@ class StandInPolicy:
     """Chunk value = 100 * call + position; gripper negative. Records what it was called with."""
 
     def __init__(self, horizon=7):
-        self.config = SimpleNamespace(context_steps=3, horizon=horizon)
+        self.config = SimpleNamespace(context_steps=3, horizon=horizon, action_dim=7)
         self.calls = []
 
-    def predict_action_chunk(self, obs, num_steps=None, generator=None):
-        self.calls.append({k: v.clone() for k, v in obs.items()} | {"num_steps": num_steps})
+    def predict_action_chunk(self, obs, num_steps=None, generator=None, noise=None):
+        self.calls.append({k: v.clone() for k, v in obs.items()} | {"num_steps": num_steps, "noise": noise})
         b, h, call = obs["state_ee"].shape[0], self.config.horizon, len(self.calls) - 1
         chunk = torch.zeros(b, h, 7)
         chunk[:, :, 0] = 100 * call + torch.arange(h)
@@ -217,6 +218,26 @@ def test_agent_replans_each_slot_on_its_own_schedule():
         agent.observe({0: _obs(step), 1: _obs(step - 1)})
         agent.act([0, 1])
     assert [len(c["state_ee"]) for c in policy.calls] == [1, 1, 1]  # slot 0 @0, slot 1 @0, slot 0 @3
+
+
+def test_each_episode_samples_its_own_noise_whatever_it_is_batched_with():
+    def noise_of(starts, slot):
+        policy = StandInPolicy()
+        agent = Agent(policy, StandInImageEncoder(), StandInTextEncoder(), torch.device("cpu"))
+        for s, seed in starts.items():
+            agent.start(s, "go", seed=seed)
+        agent.observe({s: _obs(0) for s in starts})
+        agent.act(list(starts))
+        [call] = policy.calls
+        return call["noise"][list(starts).index(slot)]
+
+    alone, batched = noise_of({0: 9}, 0), noise_of({3: 5, 1: 9}, 1)
+    assert alone.shape == (7, 7) and torch.equal(alone, batched)
+    assert not torch.equal(alone, noise_of({0: 10}, 0))
+    episode = Episode("libero_spatial", 0, "t0", "go", 1)
+    assert episode.seed(0) == 3708395467847572367  # fixed: a change here changes every recorded result
+    seeds = {Episode("libero_spatial", t, "t", "go", i).seed(r) for t in (0, 1) for i in (0, 1) for r in (0, 1)}
+    assert len(seeds) == 8
 
 
 # ---- the episode loop over worker processes --------------------------------------------------------------

@@ -181,9 +181,9 @@ class CapturingPolicy:
     """Records the observation the evaluator's agent asks a chunk for."""
 
     def __init__(self):
-        self.config, self.calls = SimpleNamespace(context_steps=3, horizon=7), []
+        self.config, self.calls = SimpleNamespace(context_steps=3, horizon=7, action_dim=7), []
 
-    def predict_action_chunk(self, obs, num_steps=None, generator=None):
+    def predict_action_chunk(self, obs, num_steps=None, generator=None, noise=None):
         self.calls.append(obs)
         return torch.zeros(obs["state_ee"].shape[0], self.config.horizon, 7)
 

@@ -1,0 +1,88 @@
+"""`worlddit compare A B`: two evaluations of one suite side by side, per task and in all, with Fisher's exact
+test of each difference and, in words, whether it is beyond noise.
+
+A result is an eval output folder (its summary.json, also what `eval-merge` and each stage of `select` write)
+or a summary.json itself. Per-task p-values are Holm-adjusted over the tasks both results hold, so that a suite
+of many tasks does not call a difference between identical policies beyond noise by chance.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from common.errors import ConfigError
+from evaluation.results import SUMMARY, format_rate
+from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, wilson_interval
+
+
+def load_summary(path: Path) -> dict:
+    """The summary of an eval folder, or a summary.json given directly."""
+    path = Path(path)
+    file = path / SUMMARY if path.is_dir() else path
+    if not file.is_file():
+        raise ConfigError(f"{path}: no {SUMMARY} (give an eval --out folder or its {SUMMARY})")
+    summary = json.loads(file.read_text())
+    if "tasks" not in summary or "suite" not in summary:
+        raise ConfigError(f"{file}: not an eval summary (no 'suite' and 'tasks')")
+    return summary
+
+
+def compare(a: dict, b: dict) -> dict:
+    """Per-task and overall counts of both summaries (over the tasks both hold), B - A in points with Newcombe's
+    95% interval, and Fisher's exact two-sided p (per task also Holm-adjusted)."""
+    if a["suite"] != b["suite"]:
+        raise ConfigError(f"the results are of different suites ({a['suite']} and {b['suite']}): nothing to compare")
+    rows_a, rows_b = ({row["task"]: row for row in s["tasks"] if row["episodes"]} for s in (a, b))
+    shared = sorted(rows_a.keys() & rows_b.keys())
+    if not shared:
+        raise ConfigError("the two results share no task with finished episodes")
+    tasks = [_difference(rows_a[t], rows_b[t]) | {"task": t, "task_name": rows_a[t]["task_name"]} for t in shared]
+    for row, adjusted in zip(tasks, holm([row["p"] for row in tasks])):
+        row["p_holm"] = adjusted
+    pooled = [{k: sum(rows[t][k] for t in shared) for k in ("successes", "episodes")} for rows in (rows_a, rows_b)]
+    return {"suite": a["suite"], "tasks": tasks, "overall": _difference(*pooled),
+            "only_a": sorted(rows_a.keys() - rows_b.keys()), "only_b": sorted(rows_b.keys() - rows_a.keys())}
+
+
+def _difference(a: dict, b: dict) -> dict:
+    counts = (a["successes"], a["episodes"], b["successes"], b["episodes"])
+    return {"a": [a["successes"], a["episodes"]], "b": [b["successes"], b["episodes"]],
+            "difference": b["successes"] / b["episodes"] - a["successes"] / a["episodes"],
+            "difference_95": difference_interval(*counts), "p": fisher_exact(*counts)}
+
+
+def verdict(difference: float, p: float) -> str:
+    """The comparison in words."""
+    if p < ALPHA:
+        better = "B" if difference > 0 else "A"
+        return f"beyond noise: {better} is better (p = {p:.3g} < {ALPHA})"
+    return f"within noise (p = {p:.3g} >= {ALPHA}): these episodes do not tell A and B apart"
+
+
+def format_comparison(result: dict, name_a: str, name_b: str) -> str:
+    def counts(pair) -> str:
+        s, n = pair
+        return f"{s:>3}/{n:<3} {format_rate(s / n, wilson_interval(s, n))}"
+
+    lines = [f"A: {name_a}", f"B: {name_b}", f"{result['suite']}: success, 95% intervals; B - A in points; Fisher "
+             f"exact p, per task Holm-adjusted over {len(result['tasks'])} tasks",
+             f"{'task':>4}  {'A':<30}  {'B':<30}  {'B - A':>6}  {'p':>6}  {'p Holm':>6}  name", "-" * 110]
+    for row in result["tasks"]:
+        name = row["task_name"] + ("  *" if row["p_holm"] < ALPHA else "")
+        lines.append(f"{row['task']:>4}  {counts(row['a']):<30}  {counts(row['b']):<30}  "
+                     f"{100 * row['difference']:+6.1f}  {row['p']:6.3f}  {row['p_holm']:6.3f}  {name}")
+    overall = result["overall"]
+    lo, hi = overall["difference_95"]
+    lines += ["-" * 110, f"{'all':>4}  {counts(overall['a']):<30}  {counts(overall['b']):<30}  "
+                         f"{100 * overall['difference']:+6.1f}  {overall['p']:6.3f}",
+              f"overall: B - A = {100 * overall['difference']:+.1f} points (95% interval {100 * lo:+.1f}.."
+              f"{100 * hi:+.1f}), {verdict(overall['difference'], overall['p'])}"]
+    flagged = [row for row in result["tasks"] if row["p_holm"] < ALPHA]
+    lines.append(f"tasks beyond noise (*, Holm-adjusted p < {ALPHA}): "
+                 + (", ".join(f"{row['task']} ({verdict(row['difference'], row['p_holm'])})" for row in flagged)
+                    if flagged else "none"))
+    for side, only in (("A", result["only_a"]), ("B", result["only_b"])):
+        if only:
+            lines.append(f"only {side} holds tasks {', '.join(map(str, only))}: left out of the comparison")
+    return "\n".join(lines)

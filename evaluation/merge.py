@@ -1,0 +1,93 @@
+"""`worlddit eval-merge SHARD_DIR... --out DIR`: the folders of the N jobs of one evaluation (`eval --shard I/N`,
+one per machine) joined into the folder one unsharded run would have written: its results.jsonl in plan order,
+eval_config.json and summary.json. Shards of different checkpoints or settings, a shard twice, a missing shard,
+or episodes that overlap or are missing are refused: the merged numbers must be those of one run."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from common.errors import ConfigError
+from common.files import atomic_write_json, atomic_write_text
+from common.records import describe_differences
+from evaluation.results import RESULTS, SETTINGS, SUMMARY, EpisodeResult, ResultsLog, format_table, summarize
+from evaluation.runner import PLAN_KEYS, RESUME_KEYS, plan_of
+
+_SHARED_KEYS = tuple(k for k in (*RESUME_KEYS, *PLAN_KEYS) if k != "shard_index")  # what every shard agrees on
+SHOWN = 3  # missing or overlapping episodes named in a refusal
+
+
+class ShardMismatch(ConfigError):
+    """The folders given are not the complete, disjoint shards of one evaluation."""
+
+
+def merge_shards(shards: list[Path], out: Path) -> dict:
+    """Join the shard folders into `out`; returns the summary (also written to out/summary.json)."""
+    shards, out = [Path(s) for s in shards], Path(out)
+    settings = [_read_json(s / SETTINGS, s) for s in shards]
+    first = settings[0]
+    for shard, s in zip(shards[1:], settings[1:]):
+        changed = describe_differences({k: first.get(k) for k in _SHARED_KEYS}, {k: s.get(k) for k in _SHARED_KEYS})
+        if changed:
+            raise ShardMismatch(f"{shard} is not a shard of the evaluation in {shards[0]} ({changed})")
+    count = first.get("shard_count") or 1  # a folder from before sharding is its evaluation's one shard
+    indices = [s["shard_index"] for s in settings]
+    repeated = sorted({i for i in indices if indices.count(i) > 1})
+    missing = sorted(set(range(count)) - set(indices))
+    if repeated or missing:
+        raise ShardMismatch(f"shards {'repeated' if repeated else 'missing'}: "
+                            f"{', '.join(f'{i}/{count}' for i in repeated or missing)} (give each of 0..{count - 1} "
+                            f"once)")
+    if out.resolve() in {s.resolve() for s in shards} or (out / RESULTS).exists():
+        raise ConfigError(f"{out} already holds results: choose an empty --out for the merged evaluation")
+
+    plan = plan_of(first)
+    results = _disjoint_results(shards, plan)
+    simulators = [_read_json(s / SUMMARY, s).get("simulator") or {} for s in shards]
+    for shard, record in zip(shards[1:], simulators[1:]):
+        if record.get("versions") != simulators[0].get("versions"):
+            raise ShardMismatch(f"{shards[0]} and {shard} ran on different simulators ({simulators[0].get('versions')} "
+                                f"and {record.get('versions')}): their results would mix")
+
+    order = {e.key: n for n, e in enumerate(plan)}
+    results.sort(key=lambda r: order[r.key])
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / RESULTS, "".join(json.dumps(asdict(r)) + "\n" for r in results))
+    atomic_write_json(out / SETTINGS, {**first, "out": str(out), "shard_index": 0, "shard_count": 1,
+                                       "merged_from": [str(s) for s in shards]})
+    summary = summarize(plan, results) | {"simulator": simulators[0]}
+    atomic_write_json(out / SUMMARY, summary)
+    print(format_table(summary))
+    return summary
+
+
+def _disjoint_results(shards: list[Path], plan: list) -> list[EpisodeResult]:
+    """Every planned episode's result, each from exactly one shard."""
+    planned, seen, results = {e.key for e in plan}, {}, []
+    for shard in shards:
+        for r in ResultsLog(shard / RESULTS).read():
+            if r.key not in planned:
+                raise ShardMismatch(f"{shard} holds an episode outside the evaluation's plan: {_name(r.key)}")
+            if r.key in seen:
+                raise ShardMismatch(f"episode {_name(r.key)} is in both {seen[r.key]} and {shard}")
+            seen[r.key] = shard
+            results.append(r)
+    missing = [e.key for e in plan if e.key not in seen]
+    if missing:
+        more = f" and {len(missing) - SHOWN} more" if len(missing) > SHOWN else ""
+        raise ShardMismatch(f"{len(missing)} planned episodes have no result ({', '.join(map(_name, missing[:SHOWN]))}"
+                            f"{more}): finish their shard with `worlddit eval ... --shard I/N --resume`")
+    return results
+
+
+def _name(key: tuple[str, int, int]) -> str:
+    suite, task, init = key
+    return f"{suite} task {task} init state {init}"
+
+
+def _read_json(path: Path, shard: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{shard}: no {path.name}: not the folder of a finished `worlddit eval`")
+    return json.loads(path.read_text())

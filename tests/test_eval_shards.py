@@ -1,0 +1,112 @@
+"""An evaluation split across machines (`eval --shard I/N`) and joined again (`eval-merge`): the split, and every
+refusal of folders that are not the complete, disjoint shards of one run. No simulator episodes (the merge of
+real shards, against an unsharded run, is in test_eval_sim.py)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import typer
+
+from cli import _shard
+from common.errors import ConfigError
+from evaluation.merge import ShardMismatch, merge_shards
+from evaluation.results import EpisodeResult, ResultsLog, plan_episodes, shard, summarize
+from evaluation.runner import plan_of
+from test_eval_units import TASKS
+
+SETTINGS = {"suite": "libero_spatial", "tasks": [0, 2], "first_init": 3, "episodes_per_task": 5,
+            "weights_sha256": "ab12", "max_steps": 220, "ensemble_k": 0.01, "seed": 0, "shard_count": 2}
+SIMULATOR = {"versions": {"mujoco": "3.3.7"}, "drift": []}
+
+
+def test_machine_shards_compose_with_torchrun_ranks():
+    plan = plan_episodes("libero_spatial", TASKS, first_init=0, count=7)
+    parts = [shard(shard(plan, i, 3), rank, 2) for i in range(3) for rank in range(2)]
+    keys = [e.key for part in parts for e in part]
+    assert sorted(keys) == sorted(e.key for e in plan) and len(keys) == len(plan)  # each episode exactly once
+    assert [e.init_index for e in shard(plan, 1, 3)][:3] == [1, 4, 0]  # every N-th, across tasks
+    assert max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+@pytest.mark.parametrize("text", ["2/2", "a/3", "3", "-1/2", "1/0"])
+def test_shard_option_refuses_what_is_not_i_of_n(text):
+    with pytest.raises(typer.BadParameter, match="I counts from 0"):
+        _shard(text)
+
+
+def test_shard_option_reads_i_of_n():
+    assert _shard("0/4") == (0, 4) and _shard("3/4") == (3, 4) and _shard(None) is None
+
+
+def _write_shard(folder, index, settings=SETTINGS, simulator=SIMULATOR, skip=(), extra=()):
+    """A finished shard folder as `eval --shard index/N` leaves it, episode i succeeding when i is even."""
+    settings = {**settings, "shard_index": index}
+    plan = shard(plan_of(settings), index, settings["shard_count"])
+    results = [EpisodeResult.of(e, e.init_index % 2 == 0, 7, 1.0, actions=f"{e.task}{e.init_index}")
+               for e in plan if e.key not in skip] + list(extra)
+    folder.mkdir(parents=True)
+    (folder / "eval_config.json").write_text(json.dumps(settings))
+    log = ResultsLog(folder / "results.jsonl")
+    for r in results:
+        log.append(r)
+    (folder / "summary.json").write_text(json.dumps(summarize(plan, results) | {"simulator": simulator}))
+    return results
+
+
+def test_merged_shards_are_the_run_they_split(tmp_path):
+    results = [r for i in (1, 0) for r in _write_shard(tmp_path / f"s{i}", i)]
+    summary = merge_shards([tmp_path / "s1", tmp_path / "s0"], tmp_path / "merged")
+    plan = plan_of({**SETTINGS, "shard_index": 0})
+    written = json.loads((tmp_path / "merged" / "summary.json").read_text())
+    assert written == json.loads(json.dumps(summarize(plan, results) | {"simulator": SIMULATOR}))
+    merged = ResultsLog(tmp_path / "merged" / "results.jsonl").read()
+    assert [r.key for r in merged] == [e.key for e in plan]  # in plan order, as one run's would be
+    assert summary["complete"] and summary["episodes"] == 10 and "shard" not in summary
+    config = json.loads((tmp_path / "merged" / "eval_config.json").read_text())
+    assert (config["shard_index"], config["shard_count"]) == (0, 1)
+    assert config["merged_from"] == [str(tmp_path / "s1"), str(tmp_path / "s0")]
+
+
+def test_merge_refuses_shards_of_other_settings(tmp_path):
+    _write_shard(tmp_path / "s0", 0)
+    _write_shard(tmp_path / "s1", 1, settings={**SETTINGS, "weights_sha256": "cd34", "max_steps": 100})
+    with pytest.raises(ShardMismatch, match=r"s1 is not a shard of .*s0 \(max_steps: recorded 220, now 100; "
+                                            r"weights_sha256: recorded 'ab12', now 'cd34'\)"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+
+
+def test_merge_refuses_a_repeated_or_missing_shard(tmp_path):
+    _write_shard(tmp_path / "s0", 0)
+    _write_shard(tmp_path / "again", 0)
+    with pytest.raises(ShardMismatch, match=r"shards repeated: 0/2"):
+        merge_shards([tmp_path / "s0", tmp_path / "again"], tmp_path / "merged")
+    with pytest.raises(ShardMismatch, match=r"shards missing: 1/2 \(give each of 0..1 once\)"):
+        merge_shards([tmp_path / "s0"], tmp_path / "merged")
+    assert not (tmp_path / "merged").exists()
+
+
+def test_merge_refuses_missing_and_overlapping_episodes(tmp_path):
+    plan = plan_of({**SETTINGS, "shard_index": 0})
+    _write_shard(tmp_path / "s0", 0)
+    _write_shard(tmp_path / "s1", 1, skip={plan[1].key, plan[3].key})
+    with pytest.raises(ShardMismatch, match=r"2 planned episodes have no result \(libero_spatial task 0 init state "
+                                            r"4, libero_spatial task 0 init state 6\).*--resume"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+    stray = EpisodeResult.of(plan[0], True, 3, 1.0)  # shard 0's episode, also in shard 1's folder
+    _write_shard(tmp_path / "t0", 0)
+    _write_shard(tmp_path / "t1", 1, extra=[stray])
+    with pytest.raises(ShardMismatch, match=r"episode libero_spatial task 0 init state 3 is in both .*t0 and .*t1"):
+        merge_shards([tmp_path / "t0", tmp_path / "t1"], tmp_path / "merged")
+
+
+def test_merge_refuses_shards_run_on_other_simulators_and_a_used_out(tmp_path):
+    _write_shard(tmp_path / "s0", 0)
+    _write_shard(tmp_path / "s1", 1, simulator={"versions": {"mujoco": "3.5.0"}, "drift": []})
+    with pytest.raises(ShardMismatch, match="ran on different simulators"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+    with pytest.raises(ConfigError, match="not the folder of a finished `worlddit eval`"):
+        merge_shards([tmp_path / "s0", tmp_path / "nowhere"], tmp_path / "merged")
+    with pytest.raises(ConfigError, match="already holds results"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "s0")

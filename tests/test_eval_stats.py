@@ -1,0 +1,121 @@
+"""The evaluator's statistics against published values, the intervals in summaries and selection reports, and
+`worlddit compare`. No simulator."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from common.errors import ConfigError
+from evaluation.compare import compare, format_comparison, load_summary
+from evaluation.results import EpisodeResult, format_table, plan_episodes, summarize
+from evaluation.selection import format_report
+from evaluation.stats import difference_interval, fisher_exact, holm, wilson_interval
+from test_eval_units import TASKS
+
+
+# ---- the statistics, against known values ----------------------------------------------------------------
+def test_wilson_interval_known_values():
+    assert wilson_interval(7, 10) == pytest.approx((0.3968, 0.8922), abs=1e-4)
+    lo, hi = wilson_interval(0, 10)  # all failures: not the point [0, 0] the normal approximation gives
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(50, 50)
+    assert lo == pytest.approx(0.9287, abs=1e-4) and hi == 1.0
+    assert wilson_interval(0, 0) is None
+    assert wilson_interval(450, 500) == pytest.approx((0.8706, 0.9233), abs=1e-4)
+
+
+def test_fisher_exact_known_values():
+    assert fisher_exact(3, 4, 1, 4) == pytest.approx(0.4857, abs=1e-4)  # Fisher's tea tasting, two-sided
+    assert fisher_exact(1, 4, 3, 4) == pytest.approx(0.4857, abs=1e-4)  # symmetric in A and B
+    assert fisher_exact(1, 10, 11, 14) == pytest.approx(0.002759, rel=1e-3)  # the textbook [[1, 9], [11, 3]]
+    assert fisher_exact(5, 10, 5, 10) == 1.0
+    assert fisher_exact(0, 10, 10, 10) == pytest.approx(2 / 184756)  # 2 / C(20, 10): the two extreme tables
+    assert fisher_exact(450, 500, 420, 500) == pytest.approx(0.006227, rel=1e-3)  # large counts stay exact
+    with pytest.raises(ValueError, match="outside"):
+        fisher_exact(11, 10, 0, 10)
+
+
+def test_newcombe_difference_interval_and_holm():
+    assert difference_interval(48, 80, 56, 70) == pytest.approx((0.0524, 0.3339), abs=1e-4)  # Newcombe 1998
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.5, 0.9]) == [pytest.approx(1.0), pytest.approx(1.0)]  # capped at 1
+
+
+# ---- intervals in the summary and the selection report ---------------------------------------------------
+def _result(task, init, success):
+    return EpisodeResult("libero_spatial", task, f"t{task}", init, success, 10, 1.5)
+
+
+def _summary(successes_per_task: dict[int, int], episodes: int) -> dict:
+    plan = plan_episodes("libero_spatial", TASKS, first_init=0, count=episodes)
+    return summarize(plan, [_result(t, i, i < successes_per_task[t]) for t in (0, 3) for i in range(episodes)])
+
+
+def test_summary_gives_each_rate_its_wilson_interval():
+    s = _summary({0: 7, 3: 3}, episodes=10)
+    t0, t3 = s["tasks"]
+    assert t0["wilson95"] == pytest.approx((0.3968, 0.8922), abs=1e-4)
+    assert t3["wilson95"] == pytest.approx((0.1078, 0.6032), abs=1e-4)
+    assert s["mean_success_rate"] == 0.5 and s["wilson95"] == pytest.approx(wilson_interval(10, 20))
+    table = format_table(s)
+    assert "70.0% [39.7,  89.2]" in table and "mean success 50.0% (95% interval 29.9..70.1%)" in table
+    empty = summarize(plan_episodes("libero_spatial", TASKS, 0, 2), [])
+    assert empty["wilson95"] is None and empty["tasks"][0]["wilson95"] is None
+    assert "mean success -" in format_table(empty)
+
+
+def test_selection_report_prints_intervals_and_the_held_out_tasks():
+    report = {"suite": "libero_spatial", "candidates": {"c00_a": "a", "c01_b": "b"},
+              "stages": [{"init_states": [0, 1], "played": {"c00_a": {"successes": 1, "episodes": 2},
+                                                            "c01_b": {"successes": 2, "episodes": 2}},
+                          "kept": ["c01_b"]}],
+              "chosen": {"name": "c01_b", "checkpoint": "b"}, "selection": {"successes": 2, "episodes": 2},
+              "held_out": {"successes": 7, "episodes": 10},
+              "held_out_tasks": [{"task": 0, "task_name": "t0", "successes": 7, "episodes": 10}]}
+    text = format_report(report)
+    assert "held-out success 7/10 ( 70.0% [39.7,  89.2])" in text
+    assert "held-out task  0: 7/10 ( 70.0% [39.7,  89.2])  t0" in text
+    assert "c01_b 2/2 (100.0% [34.2, 100.0])" in text
+
+
+# ---- compare ---------------------------------------------------------------------------------------------
+def test_compare_tests_each_task_and_the_pooled_rate():
+    a, b = _summary({0: 10, 3: 45}, episodes=50), _summary({0: 40, 3: 44}, episodes=50)
+    result = compare(a, b)
+    t0, t3 = result["tasks"]
+    assert t0["difference"] == pytest.approx(0.6) and t0["p"] == pytest.approx(fisher_exact(10, 50, 40, 50))
+    assert t0["p_holm"] == pytest.approx(2 * t0["p"]) and t0["p_holm"] < 0.05
+    assert t3["p"] > 0.5 and t3["p_holm"] == pytest.approx(t3["p"])  # step-down: the larger p is not multiplied
+    overall = result["overall"]
+    assert overall["a"] == [55, 100] and overall["b"] == [84, 100] and overall["p"] < 1e-4
+    text = format_comparison(result, "A.dir", "B.dir")
+    assert "overall: B - A = +29.0 points" in text and "beyond noise: B is better" in text
+    assert "tasks beyond noise (*, Holm-adjusted p < 0.05): 0 (beyond noise: B is better" in text
+
+    same = format_comparison(compare(a, _summary({0: 12, 3: 44}, episodes=50)), "A", "B")
+    assert "within noise" in same and "tasks beyond noise (*, Holm-adjusted p < 0.05): none" in same
+
+
+def test_compare_refuses_other_suites_and_names_tasks_only_one_holds():
+    a = _summary({0: 5, 3: 5}, episodes=10)
+    b = {**a, "tasks": a["tasks"][:1]}
+    assert "only A holds tasks 3" in format_comparison(compare(a, b), "A", "B")
+    with pytest.raises(ConfigError, match="different suites"):
+        compare(a, {**a, "suite": "libero_goal"})
+
+
+def test_compare_cli_reads_eval_folders_and_summary_files(tmp_path):
+    for name, successes in (("a", {0: 2, 3: 3}), ("b", {0: 9, 3: 10})):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(_summary(successes, episodes=10)))
+    result = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "b" / "summary.json")])
+    assert result.exit_code == 0, result.output
+    assert "B - A = +70.0 points" in result.output and "beyond noise: B is better" in result.output
+    with pytest.raises(ConfigError, match="no summary.json"):
+        load_summary(tmp_path / "missing")
+    result = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "nowhere")])
+    assert result.exit_code == 1 and "worlddit: error:" in result.output and "no summary.json" in result.output
