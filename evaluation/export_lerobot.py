@@ -155,6 +155,7 @@ def lerobot_config(policy, meta: dict, encoders: dict, checkpoint: Path) -> dict
         "instructions": trained_instructions(meta),
         "ensemble_k": ENSEMBLE_K,
         "seed": 0,
+        "suite": None,
         "image_convention": LEROBOT_IMAGE_CONVENTION,
         "primary_image_key": PRIMARY_IMAGE_KEY,
         "wrist_image_key": WRIST_IMAGE_KEY,

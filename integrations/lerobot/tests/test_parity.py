@@ -15,6 +15,7 @@ from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from evaluation.agent import Agent
+from evaluation.results import Episode
 from model.io import load_policy
 from pipeline.encoders import load_encoders
 from simulator import frames_from_obs, state_from_obs
@@ -89,14 +90,16 @@ def native_observations(raw: list[dict]) -> dict[int, dict]:
     return out
 
 
-def worst_difference(checkpoint, stack, task, instruction, episodes: int = 2) -> float:
-    """The largest difference between the plugin's actions and the native agent's, over `episodes` episodes."""
+def worst_difference(checkpoint, stack, task, instruction, episodes: int = 2, seed_of=lambda rollout, slot: None
+                     ) -> float:
+    """The largest difference between the plugin's actions and the native agent's over `episodes` rollouts of
+    ENVS environments; `seed_of(rollout, slot)` is the seed the native agent starts that episode with."""
     agent, rng = native_agent(checkpoint), np.random.default_rng(0)
     worst = 0.0
-    for _ in range(episodes):
+    for rollout in range(episodes):
         stack[0].reset()
         for slot in range(ENVS):
-            agent.start(slot, instruction)
+            agent.start(slot, instruction, seed_of(rollout, slot))
         for step in range(STEPS):
             raw = raw_observations(rng, step)
             got = lerobot_step(stack, raw, task.language)
@@ -113,6 +116,17 @@ def worst_difference(checkpoint, stack, task, instruction, episodes: int = 2) ->
 def test_actions_equal_the_native_agents_over_two_episodes(checkpoint, lerobot_policy, task, instruction):
     """LeRobot names the task by LIBERO's words; the plugin instructs with the trained ones, as `worlddit eval`."""
     assert worst_difference(checkpoint, lerobot_policy, task, instruction) <= TOLERANCE
+
+
+def test_with_the_suite_each_episode_is_seeded_as_worlddit_eval_seeds_it(checkpoint, exported, task, instruction):
+    """`--policy.suite` given, episode (rollout r, env i) is init state r * B + i of the task (LeRobot's LIBERO
+    env), and its sampler noise is the one `worlddit eval` draws for that episode."""
+    stack = load_lerobot_policy(exported, "--suite=libero_spatial")
+
+    def seed_of(rollout, slot):
+        return Episode("libero_spatial", task.index, task.name, task.language, rollout * ENVS + slot).seed(0)
+
+    assert worst_difference(checkpoint, stack, task, instruction, seed_of=seed_of) <= TOLERANCE
 
 
 def test_the_comparison_sees_the_image_orientation(checkpoint, exported, task, instruction):

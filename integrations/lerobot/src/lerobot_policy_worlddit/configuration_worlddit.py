@@ -32,7 +32,10 @@ class WorldDiTConfig(PreTrainedConfig):
     encoders: dict[str, Any] = field(default_factory=dict)  # frozen encoders: files in the folder, checksums
     instructions: dict[str, str] = field(default_factory=dict)  # LeRobot's task text -> the instruction trained on
     ensemble_k: float = ENSEMBLE_K  # temporal ensembling weights exp(-k i), i = 0 the oldest prediction
-    seed: int = 0  # seeds the sampler noise of the episodes, one generator per episode drawn from it
+    seed: int = 0  # the run's seed of the sampler noise (one generator per episode), as `worlddit eval --seed`
+    # The LIBERO suite lerobot-eval runs (the same as --env.task): each episode's noise is then seeded as
+    # `worlddit eval` seeds it, by (seed, suite, task, init state); None: seeds drawn from `seed` in start order.
+    suite: str | None = None
     image_convention: str = LEROBOT_IMAGE_CONVENTION  # how the frames arrive: 'opencv' upright, 'opengl' flipped
     primary_image_key: str = PRIMARY_IMAGE_KEY  # the agentview camera (B, 3, H, W), float in [0, 1]
     wrist_image_key: str = WRIST_IMAGE_KEY  # the eye-in-hand camera

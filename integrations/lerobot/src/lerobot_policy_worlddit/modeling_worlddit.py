@@ -39,6 +39,7 @@ class WorldDiTPolicy(PreTrainedPolicy):
         self._agent: Agent | None = None
         self._started = False  # the batch's episodes have begun (reset() ends them)
         self._untrained: set[str] = set()
+        self._rollouts: dict[str, int] = {}  # batches started per task: LeRobot's env i takes init i + rollout * B
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, revision=None, **kwargs) -> "WorldDiTPolicy":
@@ -87,11 +88,29 @@ class WorldDiTPolicy(PreTrainedPolicy):
                                "WorldDiTPolicy.from_pretrained(DIR) (lerobot-eval --policy.path=DIR)")
         observations = lerobot_to_observations(batch, self.config)
         if not self._started:
-            for slot, task in enumerate(_tasks(batch, len(observations))):
-                self._agent.start(slot, self._instruction(task))
+            tasks = _tasks(batch, len(observations))
+            for slot, task in enumerate(tasks):
+                self._agent.start(slot, self._instruction(task), self._episode_seed(task, slot, len(tasks)))
+            for task in set(tasks):
+                self._rollouts[task] = self._rollouts.get(task, 0) + 1
             self._started = True
         self._agent.observe(observations)
         return observations
+
+    def _episode_seed(self, task: str, slot: int, batch_size: int) -> int | None:
+        """`worlddit eval`'s seed of this episode (config.suite set): the task by its words in the suite, the init
+        state as LeRobot's LIBERO env assigns it (environment `slot` of B takes init states slot, slot + B, ...)."""
+        if self.config.suite is None:
+            return None
+        from evaluation.results import Episode
+        from simulator import list_tasks
+
+        matches = [t for t in list_tasks(self.config.suite) if t.language == task]
+        if len(matches) != 1:
+            raise ValueError(f"{len(matches)} tasks of {self.config.suite} are worded {task!r}: --policy.suite must "
+                             f"be the suite lerobot-eval runs (--env.task)")
+        init = self._rollouts.get(task, 0) * batch_size + slot
+        return Episode(self.config.suite, matches[0].index, matches[0].name, task, init).seed(self.config.seed)
 
     def _instruction(self, task: str) -> str:
         """The instruction the task's training data gave it, as `worlddit eval` instructs (by task name there)."""
