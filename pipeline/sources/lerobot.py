@@ -43,7 +43,7 @@ JOINT_KEYS = ("observation.states.joint_state",)  # (7,), in the sets converted 
 IMAGE_CONVENTION = "opencv"  # upright: rotated 180 degrees from the simulator's renders by the RLDS export
 TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobot's own default: a frame further from its timestamp than this is an error
 IMAGE_FORMATS = ("PNG", "JPEG")  # what an "image" feature's bytes may be (the datasets library writes PNG)
-MAX_EPISODE_INDEX = 10**9
+MAX_EPISODE_INDEX = 10**9  # far past any real set; keeps {episode_index:06d} names and chunk numbers sane
 
 
 class LeRobotFormatError(SourceFormatError):
