@@ -22,6 +22,7 @@ def test_one_episode_of_lerobot_eval(exported, tmp_path):
     shim = write_libero_config(tmp_path / "libero", suites=["libero_spatial"])
     out = tmp_path / "eval"
     command = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={exported}", "--policy.device=cpu",
+               "--policy.suite=libero_spatial",
                "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]",
                f"--env.observation_height={CAMERA_SIZE}", f"--env.observation_width={CAMERA_SIZE}",
                f"--env.episode_length={STEPS}", "--eval.n_episodes=1", "--eval.batch_size=1", "--seed=0",
