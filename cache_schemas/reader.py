@@ -5,7 +5,6 @@ are opened lazily per process, so a reader can be handed to DataLoader workers."
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 from functools import cached_property
@@ -16,14 +15,22 @@ import torch
 
 from cache_schemas import v1, v2
 from cache_schemas.shard_reader import FrameArray, open_frame_array
-from cache_schemas.validate import CacheError, check_manifest, check_shard, check_table
+from cache_schemas.validate import CacheError, check_manifest, check_shard, check_table, check_tables, read_manifest
 
 
 def read_table(path: Path) -> dict[str, np.ndarray]:
+    """A parquet table's columns; a file that is missing, is no parquet or holds nested columns is refused
+    naming it."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pq.read_table(path)
-    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+    try:
+        table = pq.read_table(path)
+        return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+    except FileNotFoundError:
+        raise CacheError(f"{path}: missing; the cache is incomplete: run the `worlddit cache` command again") from None
+    except (pa.ArrowException, OSError, ValueError, TypeError) as e:
+        raise CacheError(f"{path}: not a readable table ({type(e).__name__}: {str(e)[:200]})") from None
 
 
 class Cache:
@@ -37,7 +44,7 @@ class Cache:
             raise CacheError(f"{self.root}: no {v1.MANIFEST}; " + (
                 "the build did not finish: run the same `worlddit cache` command again to complete it" if unfinished
                 else "not a WorldDiT cache directory"))
-        self.manifest = json.loads(manifest_path.read_text())
+        self.manifest = read_manifest(manifest_path)
         check_manifest(self.manifest, manifest_path)
         self.dims = v2.dims(v1.dims_from_manifest(self.manifest))
         self.token_dtype = v2.token_dtype_of(self.manifest)
@@ -48,6 +55,7 @@ class Cache:
         for table, spec, name in ((self.episodes, v1.EPISODE_COLUMNS, v1.EPISODES),
                                   (self.windows, v1.WINDOW_COLUMNS, v1.WINDOWS), (tasks, v1.TASK_COLUMNS, v1.TASKS)):
             check_table(table, spec, f"{self.root / name}")
+        check_tables(self.episodes, self.windows, tasks, self.manifest, self.root)
         self.instructions = [str(s) for s in tasks["instruction"][np.argsort(tasks["task_index"])]]
         self._groups: dict[int, object] = {}
         self._arrays: dict[tuple[int, str], object] = {}
@@ -55,7 +63,9 @@ class Cache:
         self._lock = threading.Lock()  # the training loader reads from several threads
         problems = self.check_shards(deep=deep)
         if problems:
-            raise CacheError(f"{self.root}: damaged or incomplete shards:\n  " + "\n  ".join(problems[:20]))
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            raise CacheError(f"{self.root}: damaged or incomplete shards: {'; '.join(problems[:3])}{more}; "
+                             f"`worlddit inspect` lists them, the cache command with --repair rebuilds them")
 
     # ---- identity and statistics ------------------------------------------------------------------------
     suite = property(lambda self: self.manifest["suite"])
@@ -75,7 +85,11 @@ class Cache:
     def text_embeds(self) -> np.ndarray:
         import zarr
 
-        arr = zarr.open_group(self.root / v1.TEXT, mode="r")[v1.TEXT_ARRAY.name][...]
+        try:
+            arr = zarr.open_group(self.root / v1.TEXT, mode="r")[v1.TEXT_ARRAY.name][...]
+        except Exception as e:  # zarr's errors for a missing, damaged or foreign group
+            raise CacheError(f"{self.root / v1.TEXT}: unreadable text embeddings ({type(e).__name__}: "
+                             f"{str(e)[:200]})") from None
         if arr.shape != (len(self.instructions), self.dims["E"]):
             raise CacheError(f"{self.root / v1.TEXT}: text_embeds {arr.shape}, expected "
                              f"({len(self.instructions)}, {self.dims['E']})")
@@ -99,7 +113,12 @@ class Cache:
             if not path.is_dir():
                 problems.append(f"{path.name}: missing")
                 continue
-            problems += check_shard(self.group(shard), path, frames, self.specs.values(), self.dims, deep=deep)
+            try:
+                group = self.group(shard)
+            except Exception as e:  # zarr's errors for metadata that is not a Zarr group's
+                problems.append(f"{path.name}: unreadable ({type(e).__name__}: {str(e)[:200]})")
+                continue
+            problems += check_shard(group, path, frames, self.specs.values(), self.dims, deep=deep)
         return problems
 
     def group(self, shard: int):

@@ -128,6 +128,8 @@ class FrameArray:
         self.frames_per_file = meta["chunk_grid"]["configuration"]["chunk_shape"][0]
         self.frame_shape = self.shape[1:]
         self.frame_bytes = int(np.prod(self.frame_shape)) * self.dtype.itemsize
+        # the longest chunk a frame can be: zstd's worst case (ZSTD_COMPRESSBOUND) or the raw bytes, + crc32c
+        self.max_chunk = (_zstd_bound(self.frame_bytes) if compressed else self.frame_bytes) + 4
         # data file -> (base offset, index): base is the offset of its frame 0 when all its frames are present,
         # raw, of the right size and back to back (as raw arrays are written), and then the index is not kept
         self._layouts: dict[int, tuple[int | None, np.ndarray | None]] = {}
@@ -166,6 +168,11 @@ class FrameArray:
             raise CacheError(f"{self._data_file(n)}: shard index damaged (crc32c mismatch)")
         index = np.frombuffer(raw[:-4], "<u8").reshape(frames, 2)
         present = index[:min(frames, self.shape[0] - n * frames)]  # the last file's tail holds no frames
+        here = present[present[:, 0] != _MISSING]
+        end = here[:, 0].astype(np.float64) + here[:, 1]  # float: a forged offset may overflow uint64
+        if (here[:, 1] > self.max_chunk).any() or (here[:, 1] < 5).any() or (end > os.fstat(fd).st_size - size).any():
+            raise CacheError(f"{self._data_file(n)}: shard index damaged (a chunk longer than a frame's "
+                             f"{self.max_chunk} bytes, or past the data)")
         regular = (not self.compressed and (present[:, 0] != _MISSING).all()
                    and (present[:, 1] == self.frame_bytes + 4).all()
                    and (np.diff(present[:, 0].astype(np.int64)) == self.frame_bytes + 4).all())
@@ -235,6 +242,12 @@ class FrameArray:
         want = sum(len(b) for b in buffers)
         if os.preadv(fd, buffers, offset) != want:
             raise CacheError(f"{self.path}: short read at byte {offset} (truncated data file)")
+
+
+def _zstd_bound(n: int) -> int:
+    """zstd's ZSTD_COMPRESSBOUND (the most bytes a compressed frame of n bytes takes), plus room for a frame
+    header's optional fields."""
+    return n + (n >> 8) + ((128 << 10) - n >> 11 if n < 128 << 10 else 0) + 32
 
 
 def _zstd_context() -> zstandard.ZstdDecompressor:

@@ -51,6 +51,12 @@ WINDOW_COLUMNS = {"window_index": "int64", "episode_index": "int64", "start": "i
 TASK_COLUMNS = {"task_index": "int64", "instruction": "string"}
 SPLITS = ("train", "val")
 
+# build.json's marker (`schema`) and the keys every build record has had since version 1 (its value types): a
+# folder is a cache, whose own entries a rebuild may remove, only when its build.json is such a record. Records
+# written before the marker existed are recognized by these keys alone.
+BUILD_SCHEMA = "worlddit-cache-build"
+BUILD_KEYS = {"suite": str, "encoders": dict, "preprocessing": dict, "windows": dict, "sources": list,
+              "options": dict}
 # Keys every manifest has (since version 1); stage two relies on them.
 MANIFEST_KEYS = ("schema", "schema_version", "suite", "encoders", "preprocessing", "windows", "sources",
                  "counts", "stats", "build")

@@ -1,12 +1,25 @@
-"""Files that are either complete or absent, and their checksums."""
+"""Files that are either complete or absent, and their checksums.
+
+A temporary name (`.NAME.tmp-PID`, beside the real one) is created exclusively, never followed: a folder may be
+shared, and a link planted at that name would otherwise make the writer overwrite a file anywhere the user can
+write. An entry already there is refused, not removed: it is not this process's to delete."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Callable
+
+from common.errors import UserError
+
+_EXCLUSIVE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+
+
+class UnsafePathError(UserError, FileExistsError):
+    """A name a write would create or replace is taken by a link or by something else than the writer's own."""
 
 
 def temporary_name(path: Path) -> Path:
@@ -14,11 +27,40 @@ def temporary_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
+def is_temporary_name(name: str, of: str) -> bool:
+    """Whether `name` is a `temporary_name` of a file named `of` (of any process)."""
+    prefix = f".{of}.tmp-"
+    return name.startswith(prefix) and name[len(prefix):].isdigit()
+
+
+def _taken(tmp: Path) -> UnsafePathError:
+    what = "a symbolic link" if tmp.is_symlink() else "an entry of another run"
+    return UnsafePathError(f"{tmp}: the temporary name is taken ({what}); refusing to write through it or to "
+                           f"remove it: remove it yourself if it is yours, then run again")
+
+
+def create_exclusive(path: Path) -> None:
+    """Create `path` as a new empty file, failing if any entry (a link included) is there."""
+    try:
+        os.close(os.open(path, _EXCLUSIVE, 0o644))
+    except FileExistsError:
+        raise _taken(path) from None
+
+
+def make_exclusive_dir(path: Path) -> None:
+    """Create `path` as a new directory, failing if any entry (a link included) is there."""
+    try:
+        os.mkdir(path)
+    except FileExistsError:
+        raise _taken(path) from None
+
+
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """`write(tmp)` to a temporary name, then rename it to `path`: a crash never leaves a half-written file
-    under the real name (a leftover temporary one is removed on failure)."""
+    """`write(tmp)` to a temporary name created exclusively in `path`'s folder, then rename it to `path`: a crash
+    never leaves a half-written file under the real name (the temporary file is removed on failure)."""
     path = Path(path)
     tmp = temporary_name(path)
+    create_exclusive(tmp)
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -28,13 +70,38 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write(path, lambda tmp: tmp.write_text(text))
+    def write(tmp: Path) -> None:
+        with open(tmp, "r+", encoding="utf-8") as f:  # the file just created: no truncating open by name
+            f.write(text)
+
+    atomic_write(path, write)
 
 
-def atomic_write_json(path: Path, data) -> None:
-    """`data` as indented JSON, atomically, its folder made if missing."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(Path(path), json.dumps(data, indent=2) + "\n")
+class NonFiniteError(UserError, ValueError):
+    """A record that would hold NaN or an infinity: no JSON reader but Python's accepts those."""
+
+
+def _non_finite_key(data, where: str = "") -> str | None:
+    """The dotted key of the first NaN or infinity in `data`, None where there is none."""
+    if isinstance(data, float) and not math.isfinite(data):
+        return where or "the value"
+    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, (list, tuple)) else ()
+    for k, v in items:
+        found = _non_finite_key(v, f"{where}.{k}" if where else str(k))
+        if found:
+            return found
+    return None
+
+
+def atomic_write_json(path: Path, data, indent: int = 2, sort_keys: bool = False, finite: bool = False) -> None:
+    """`data` as indented JSON, atomically, its folder made if missing. `finite`: refuse NaN and infinities
+    (records other programs read: they would reject the file) in one line naming the key."""
+    path = Path(path)
+    key = _non_finite_key(data) if finite else None
+    if key is not None:
+        raise NonFiniteError(f"{path}: {key} is not a finite number; refusing to write it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(data, indent=indent, sort_keys=sort_keys) + "\n")
 
 
 def sha256_file(path: Path) -> str:

@@ -17,9 +17,12 @@ from cache_schemas.validate import CacheError
 from common.devices import resolve_device
 from common.distributed import Dist
 from common.errors import UserError
-from common.files import atomic_write, atomic_write_text, sha256_file, temporary_name
+from common.files import UnsafePathError, atomic_write, atomic_write_json, make_exclusive_dir, sha256_file, \
+    temporary_name
 from common.records import describe_differences
 from pipeline import encoders as enc
+from pipeline.cache_folder import SHARD_NAME, is_own_shard, is_own_text, read_build_record, refuse_link, \
+    refuse_links, remove_cache
 from pipeline.plan import EpisodePlan, plan_cache
 from pipeline.preprocess import preprocessing_constants
 from pipeline.shard_writer import full_disk_resumable, shard_is_complete
@@ -74,6 +77,7 @@ def _log(msg: str) -> None:
 def _build_record(cfg: CacheConfig, source, image_identity: dict, text_identity: dict, dtype: str) -> dict:
     """Everything the cache's bytes depend on; a re-run must match it to continue a build."""
     return {
+        "schema": v1.BUILD_SCHEMA,
         "suite": cfg.suite,
         "encoders": {"image": image_identity, "text": text_identity, "compute_dtype": dtype},
         "preprocessing": preprocessing_constants(),
@@ -157,22 +161,31 @@ def build_cache(cfg: CacheConfig) -> Path:
 
 
 def _remove_damaged_shards(out: Path) -> None:
-    """--repair: check every chunk's crc32c of every complete shard of a finished cache, as `worlddit inspect`
-    does, and remove the shards with a problem (only those: they are this build's own), so that this run writes
-    them again; missing or unfinished shards it writes anyway."""
+    """--repair: check every chunk's crc32c of every shard the finished cache's manifest counts, as `worlddit
+    inspect` does, and remove the damaged ones (only those, at the cache's own shard names: a Zarr store there
+    that is not one of the cache's is left alone), so that this run writes them again; missing shards it
+    writes anyway."""
     import zarr
 
-    from cache_schemas.validate import check_shard
+    from cache_schemas.validate import check_manifest, check_shard, read_manifest
     from common.progress import progress
 
-    if not (out / v1.MANIFEST).is_file():
+    path = out / v1.MANIFEST
+    if not path.is_file():
         raise CacheConfigMismatch(f"--repair: {out} holds no finished cache; run the same command without "
                                   f"--repair to complete the build")
-    manifest = json.loads((out / v1.MANIFEST).read_text())
+    manifest = read_manifest(path)
+    check_manifest(manifest, path)
     dims, specs = v2.dims(v1.dims_from_manifest(manifest)), v2.frame_arrays(v2.token_dtype_of(manifest))
+    folder = out / v1.SHARDS
+    shards = sorted(p for p in folder.iterdir() if SHARD_NAME.fullmatch(p.name)
+                    and int(p.name.removesuffix(".zarr")) < manifest["counts"]["shards"]) if folder.is_dir() else []
+    for path in shards:
+        refuse_link(path)
     damaged = []
-    for path in progress(sorted((out / v1.SHARDS).glob("*.zarr")), desc="verifying", unit="shard"):
-        if not shard_is_complete(path):
+    for path in progress(shards, desc="verifying", unit="shard"):
+        if not is_own_shard(path):
+            damaged.append(path)  # at the cache's own name, unfinished or its record unreadable
             continue
         try:
             group = zarr.open_group(path, mode="r")
@@ -180,10 +193,15 @@ def _remove_damaged_shards(out: Path) -> None:
         except Exception as e:  # an unreadable index or metadata is damage too
             problems = [f"{path.name}: {e}"]
         if problems:
-            damaged.append(path.name)
-            shutil.rmtree(path)
-    _log(f"repair: {len(damaged)} damaged shard(s) removed to be rebuilt: {', '.join(damaged)}" if damaged
-         else "repair: every complete shard verified, nothing damaged")
+            damaged.append(path)
+    for path in damaged:
+        if not (path / "zarr.json").is_file():
+            raise CacheConfigMismatch(f"--repair: {path} is not a Zarr store, so not one of this cache's "
+                                      f"shards; refusing to remove it: move it away and run again")
+    for path in damaged:
+        shutil.rmtree(path)
+    _log(f"repair: {len(damaged)} damaged shard(s) removed to be rebuilt: {', '.join(p.name for p in damaged)}"
+         if damaged else "repair: every complete shard verified, nothing damaged")
 
 
 def _log_split(episodes: list[EpisodePlan], val_fraction: float) -> None:
@@ -207,7 +225,7 @@ def _check_disk(out: Path, record: dict, episodes: list[EpisodePlan], force: boo
     holding `out` has less free space than that plus a margin (unless `force`)."""
     token_dtype = record["options"]["token_dtype"]
     per_frame = v2.bytes_per_frame(token_dtype, v2.dims(v1.dims_from_manifest(record)))
-    continuing = _recorded(out) == record  # else --overwrite will remove the shards there, complete or not
+    continuing = _same_build(read_build_record(out), record)  # else --overwrite removes the shards there
     todo = sum(ep.length for ep in episodes
                if not (continuing and shard_is_complete(out / v1.SHARDS / v1.shard_name(ep.shard))))
     need = todo * per_frame
@@ -223,46 +241,34 @@ def _check_disk(out: Path, record: dict, episodes: list[EpisodePlan], force: boo
                              f"or pass --force to try anyway")
 
 
-def _recorded(out: Path) -> dict | None:
-    """The build record in `out`, None where there is none."""
-    path = out / v1.BUILD_CONFIG
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CacheConfigMismatch(f"{path}: not readable as JSON ({e}); the build record of this folder is "
-                                  f"damaged: build into another --out") from e
-
-
-def _cache_entries(out: Path) -> list[Path]:
-    """The entries of `out` that a build writes (its files, tables, shards and temporary names)."""
-    ours = {v1.MANIFEST, v1.BUILD_CONFIG, v1.EPISODES, v1.WINDOWS, v1.TASKS, v1.TEXT, v1.SHARDS}
-    return [p for p in out.iterdir() if p.name in ours or (p.name.startswith(".") and ".tmp-" in p.name)]
+def _same_build(existing: dict | None, record: dict) -> bool:
+    """Whether a folder's build record is this build's (a record from before the schema marker included)."""
+    return existing is not None and {**existing, "schema": v1.BUILD_SCHEMA} == record
 
 
 def _claim(out: Path, record: dict, overwrite: bool) -> None:
     """Start a build, continue the same one, or refuse a different one. `overwrite` replaces a cache with
-    another configuration, removing only what a build writes: a folder without a build record is not a cache
-    and is never touched, and files of the user's inside a cache are left where they are."""
-    path = out / v1.BUILD_CONFIG
+    another configuration, removing only the cache's own entries (pipeline.cache_folder): a folder without
+    this project's build record is not a cache and is never touched, and files of the user's inside a cache
+    are left where they are."""
     if out.exists() and not out.is_dir():
         raise CacheConfigMismatch(f"--out {out} is a file, not a directory")
-    if path.is_file():
-        existing = _recorded(out)
-        if existing == record:
+    if out.is_dir():
+        refuse_links(out)
+    existing = read_build_record(out)
+    if existing is not None:
+        if _same_build(existing, record):
             return
         if not overwrite:
             raise CacheConfigMismatch(f"{out} holds a cache built with another configuration "
                                       f"({describe_differences(existing, record)}); use another --out, or "
                                       f"--overwrite to replace it")
-        for entry in _cache_entries(out):
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        remove_cache(out)
     elif out.exists() and any(out.iterdir()):
         raise CacheConfigMismatch(f"--out {out} is not empty and holds no WorldDiT cache ({v1.BUILD_CONFIG} "
                                   f"missing); refusing to write into it or delete it: choose an empty or new folder")
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True))
+    atomic_write_json(out / v1.BUILD_CONFIG, record, indent=1, sort_keys=True, finite=True)
 
 
 def _write_parquet(path: Path, columns: dict) -> None:
@@ -295,7 +301,7 @@ def _finalize(cfg: CacheConfig, out: Path, tasks, episodes: list[EpisodePlan], t
                 "windows": record["windows"], "source": record["source"], "sources": record["sources"],
                 "counts": counts, "stats": _statistics(out, episodes),
                 "build": {**record["options"], "arrays": arrays}}
-    atomic_write_text(out / v1.MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
+    atomic_write_json(out / v1.MANIFEST, manifest, indent=1, sort_keys=True, finite=True)
     cache = open_cache(out)  # the reader's own check, before we call it done
     _log(f"done: {out} ({counts['episodes']} episodes, {counts['frames']} frames, {counts['windows']} windows, "
          f"{len(cache.instructions)} tasks)")
@@ -331,12 +337,20 @@ def _write_text_embeddings(out: Path, embeds: np.ndarray) -> None:
     import zarr
     from zarr.codecs import Crc32cCodec
 
-    tmp = temporary_name(out / v1.TEXT)
-    zarr.open_group(tmp, mode="w").create_array(v1.TEXT_ARRAY.name, data=embeds, chunks=embeds.shape,
-                                                compressors=[Crc32cCodec()])
-    if (out / v1.TEXT).exists():
-        shutil.rmtree(out / v1.TEXT)
-    os.rename(tmp, out / v1.TEXT)
+    final, tmp = out / v1.TEXT, temporary_name(out / v1.TEXT)
+    if final.exists() and not is_own_text(final):
+        raise UnsafePathError(f"{final}: not the text embeddings this build writes (a user's entry or a link at "
+                              f"its name); refusing to replace it: move it away and run again")
+    make_exclusive_dir(tmp)
+    try:
+        zarr.open_group(tmp, mode="w").create_array(v1.TEXT_ARRAY.name, data=embeds, chunks=embeds.shape,
+                                                    compressors=[Crc32cCodec()])
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if final.exists():
+        shutil.rmtree(final)
+    os.rename(tmp, final)
 
 
 def _statistics(out: Path, episodes: list[EpisodePlan]) -> dict:

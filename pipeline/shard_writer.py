@@ -28,8 +28,9 @@ import torch
 
 from cache_schemas import v1, v2
 from cache_schemas.validate import data_files
-from common.threads import ordered_map
 from common.errors import UserError
+from common.files import UnsafePathError, is_temporary_name, make_exclusive_dir, temporary_name
+from common.threads import ordered_map
 from pipeline.encoders import ImageEncoder
 from pipeline.plan import EpisodePlan
 from pipeline.preprocess import CLIP_MEAN, CLIP_STD, TARGET_PATCH_INDICES, patchify, preprocess_frames
@@ -127,18 +128,22 @@ def write_shard(root: Path, shard: int, episodes: list[EpisodePlan], source: Sou
     """Write shard `shard` in the format the build record (written first, read by every worker) names."""
     shards_dir = Path(root) / v1.SHARDS
     final = shards_dir / v1.shard_name(shard)
-    for stale in shards_dir.glob(f".{final.name}.tmp-*"):  # left by a killed run; shards are never shared
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp = shards_dir / f".{final.name}.tmp-{os.getpid()}"
+    if final.exists() or final.is_symlink():  # the build writes only shards that are not complete
+        raise UnsafePathError(f"{final}: exists but is not a complete shard (a user's entry, a link, or a damaged "
+                              f"shard at its name); refusing to replace it: move it away, or rebuild the damaged "
+                              f"shards of a finished cache with --repair")
+    for stale in shards_dir.iterdir():  # left by a killed run; shards are never shared
+        if is_temporary_name(stale.name, final.name) and stale.is_dir() and not stale.is_symlink():
+            shutil.rmtree(stale)
+    tmp = temporary_name(final)
     token_dtype = json.loads((Path(root) / v1.BUILD_CONFIG).read_text())["options"]["token_dtype"]
+    make_exclusive_dir(tmp)
     try:
         with full_disk_resumable(root, f"writing shard {final.name}"):
             _write(tmp, episodes, source, encoder, batch_size, v2.dims(dims), token_dtype, on_frames, prep_threads)
     except DiskFullError:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if final.exists():
-        shutil.rmtree(final)
     os.rename(tmp, final)
 
 

@@ -243,20 +243,20 @@ def test_a_full_disk_while_writing_the_manifest_ends_in_one_error_and_the_same_c
         caches, raw_suite, tiny_encoders, tmp_path, monkeypatch):
     import pipeline.build as build
 
-    original = build.atomic_write_text
+    original = build.atomic_write_json
 
-    def write(path, text):
+    def write(path, data, **kwargs):
         if Path(path).name == "manifest.json":
             raise OSError(errno.ENOSPC, "No space left on device")
-        return original(path, text)
+        return original(path, data, **kwargs)
 
-    monkeypatch.setattr(build, "atomic_write_text", write)
+    monkeypatch.setattr(build, "atomic_write_json", write)
     out = tmp_path / "full"
     with pytest.raises(DiskFullError, match="disk is full .writing the tables and the manifest.*run the same command"):
         build_cache(config(raw_suite, out, tiny_encoders))
     with pytest.raises(CacheError, match="did not finish"):
         open_cache(out)
-    monkeypatch.setattr(build, "atomic_write_text", original)  # space freed
+    monkeypatch.setattr(build, "atomic_write_json", original)  # space freed
     build_cache(config(raw_suite, out, tiny_encoders))
     assert tree_bytes(out) == tree_bytes(caches["float16"])
 
