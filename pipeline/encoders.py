@@ -3,12 +3,21 @@
 Weights come from the hub cache, a local file/directory, or an explicit random init (seeded, so a random encoder
 is reproducible and its checksum verifiable). There is no silent fallback: missing weights are an error that
 says how to provide them. `identity` records what was loaded; `load_encoders(identity)` rebuilds and verifies it.
+
+Nothing loaded runs code of its own: transformers is called with `trust_remote_code=False` on concrete CLIP
+classes (never an Auto class that an `auto_map` could redirect), a text-encoder folder that asks for custom code
+is refused, weights are safetensors only, and names are checked before anything is loaded: a timm name must be
+one of timm's registered models (no `hf-hub:` or `local-dir:` schemes), a text encoder a folder holding the
+expected files or a plain `owner/name` hub id. A folder's config is checked against its weights file's size
+before the model is built, so a few-KB config cannot make the loader allocate gigabytes.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
+import re
 from pathlib import Path
 
 import torch
@@ -30,6 +39,21 @@ class EncoderWeightsNotFound(UserError, RuntimeError):
 
 class EncoderMismatchError(UserError, RuntimeError):
     """Loaded weights differ from the ones a cache or checkpoint was made with."""
+
+
+class EncoderNameError(UserError, ValueError):
+    """An encoder name, folder or recorded identity that is refused before anything is loaded."""
+
+
+HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,95}/[A-Za-z0-9][A-Za-z0-9_.-]{0,95}")
+TEXT_CONFIG_TYPES = ("clip_text_model", "clip")  # a CLIP text tower's config, alone or inside a full CLIP config
+TOKENIZER_FILES = (("tokenizer.json",), ("vocab.json", "merges.txt"))  # either set loads a CLIP tokenizer
+TEXT_WEIGHTS = "model.safetensors"
+# A folder's model (float32 parameters) may be at most this multiple of its weights file (float16 files hold
+# half) plus the slack, checked on the meta device before any memory is allocated; random weights have no
+# file, so only the cap bounds them.
+WEIGHTS_FILE_FACTOR, WEIGHTS_SLACK_BYTES, RANDOM_MAX_BYTES = 2, 16 << 20, 4 << 30
+IMAGE_SOURCES, TEXT_SOURCES = ("hub", "file", "random"), ("hub", "dir", "random")
 
 
 COMPUTE_DTYPES = ("auto", "float32", "bfloat16", "float16")  # the encoders' compute dtypes, by torch name
@@ -98,6 +122,7 @@ def load_image_encoder(name: str = IMAGE_ENCODER_DEFAULT, weights: Path | None =
 
     device = resolve_device(device) if isinstance(device, str) else device
     dtype = resolve_dtype(dtype, device) if isinstance(dtype, str) else dtype
+    check_image_name(name)
     if random and weights is not None:
         raise ConfigError("--random-weights and --image-weights exclude each other")
     if random:
@@ -111,7 +136,11 @@ def load_image_encoder(name: str = IMAGE_ENCODER_DEFAULT, weights: Path | None =
         if not weights.is_file():
             raise EncoderWeightsNotFound(f"--image-weights {weights}: no such file")
         model = timm.create_model(name, pretrained=False, num_classes=0)
-        missing, unexpected = model.load_state_dict(load_file(weights), strict=False)
+        try:
+            missing, unexpected = model.load_state_dict(load_file(weights), strict=False)
+        except Exception as e:  # safetensors' error for a file that is none, torch's for a tensor's shape
+            raise EncoderMismatchError(f"{weights}: not safetensors weights of timm model {name!r} "
+                                       f"({type(e).__name__}: {str(e)[:200]})") from None
         if missing or unexpected:
             raise EncoderMismatchError(f"{weights} does not fit timm model {name!r}: "
                                        f"missing {missing[:5]}, unexpected {unexpected[:5]}")
@@ -132,6 +161,90 @@ def load_image_encoder(name: str = IMAGE_ENCODER_DEFAULT, weights: Path | None =
     return ImageEncoder(model, identity, device, dtype)
 
 
+def check_image_name(name: str) -> None:
+    """A timm model registered in this process: no hub schemes (`hf-hub:`, `local-dir:`), which would fetch a
+    config and weights the name alone does not pin."""
+    import timm
+
+    if not isinstance(name, str) or ":" in name or not timm.is_model(name):
+        raise EncoderNameError(f"image encoder {name!r}: not a registered timm model name (e.g. "
+                               f"{IMAGE_ENCODER_DEFAULT}); hub schemes such as hf-hub: are not loaded")
+
+
+def _read_json_object(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_bytes())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise EncoderNameError(f"{path}: not readable as JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise EncoderNameError(f"{path}: a JSON {type(data).__name__}, expected an object")
+    return data
+
+
+def check_text_folder(folder: Path, random: bool) -> None:
+    """A save_pretrained folder of a CLIP text tower: its config (a CLIP one, no custom code), a tokenizer, and
+    (unless random) safetensors weights. Refused in one line naming the file and the key."""
+    config = _read_json_object(folder / "config.json")
+    for name in ("config.json", "tokenizer_config.json"):
+        data = config if name == "config.json" else (
+            _read_json_object(folder / name) if (folder / name).is_file() else {})
+        if "auto_map" in data:
+            raise EncoderNameError(f"{folder / name}: auto_map asks to run the folder's own Python code; refused "
+                                   f"(a CLIP text encoder needs none)")
+    if config.get("model_type") not in TEXT_CONFIG_TYPES:
+        raise EncoderNameError(f"{folder / 'config.json'}: model_type {config.get('model_type')!r}, expected one of "
+                               f"{TEXT_CONFIG_TYPES}")
+    if not any(all((folder / f).is_file() for f in files) for files in TOKENIZER_FILES):
+        raise EncoderNameError(f"{folder}: no tokenizer ({' or '.join(' + '.join(f) for f in TOKENIZER_FILES)})")
+    if not random and not (folder / TEXT_WEIGHTS).is_file():
+        raise EncoderNameError(f"{folder}: no {TEXT_WEIGHTS} (weights are read from safetensors only)")
+
+
+def check_text_name(name: str, random: bool) -> bool:
+    """True for a local folder (checked: `check_text_folder`), False for a plain `owner/name` hub id."""
+    if isinstance(name, str) and Path(name).is_dir():
+        check_text_folder(Path(name), random)
+        return True
+    if not isinstance(name, str) or not HUB_ID.fullmatch(name) or ".." in name:
+        raise EncoderNameError(f"text encoder {name!r}: neither an existing save_pretrained folder nor a plain "
+                               f"owner/name hub id (e.g. {TEXT_ENCODER_DEFAULT})")
+    return False
+
+
+def _tokenizer(name: str):
+    from transformers import CLIPTokenizer
+
+    try:
+        return CLIPTokenizer.from_pretrained(name, trust_remote_code=False)
+    except OSError:
+        raise
+    except Exception as e:  # the tokenizers library's errors for a file that holds no tokenizer
+        raise EncoderNameError(f"{name}: no loadable CLIP tokenizer ({type(e).__name__}: {str(e)[:200]})") from None
+
+
+def _text_config(name: str, local: bool):
+    """The CLIP text config, its sizes checked: on the meta device, the model's parameters may not exceed
+    what the folder's weights file can hold (or RANDOM_MAX_BYTES without one)."""
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection
+
+    where = Path(name) / "config.json" if local else name
+    try:
+        config = CLIPTextConfig.from_pretrained(name, trust_remote_code=False)
+        with torch.device("meta"):
+            nbytes = sum(p.numel() * 4 for p in CLIPTextModelWithProjection(config).parameters())
+    except OSError:
+        raise
+    except Exception as e:  # transformers' and huggingface_hub's errors for values that build no CLIP tower
+        raise EncoderNameError(f"{where}: not a CLIP text configuration ({type(e).__name__}: {e})") from None
+    weights = Path(name) / TEXT_WEIGHTS
+    limit = (WEIGHTS_FILE_FACTOR * weights.stat().st_size + WEIGHTS_SLACK_BYTES if local and weights.is_file()
+             else RANDOM_MAX_BYTES)
+    if nbytes > limit:
+        raise EncoderNameError(f"{where}: declares a model of {nbytes / 1e6:.0f} MB of parameters, more than its "
+                               f"weights can hold ({limit / 1e6:.0f} MB); refused before allocating it")
+    return config
+
+
 def _check_vit(model: nn.Module, name: str) -> None:
     patch = getattr(getattr(model, "patch_embed", None), "patch_size", None)
     size = getattr(getattr(model, "patch_embed", None), "img_size", None)
@@ -144,20 +257,22 @@ def _check_vit(model: nn.Module, name: str) -> None:
 
 def load_text_encoder(name: str = TEXT_ENCODER_DEFAULT, random: bool = False,
                       device: str | torch.device = "cpu") -> TextEncoder:
-    from transformers import AutoTokenizer, CLIPTextConfig, CLIPTextModelWithProjection
+    from transformers import CLIPTextModelWithProjection
     from transformers.utils import logging
 
     logging.disable_progress_bar()  # one bar per 37-tensor load is noise in a cache log
     device = resolve_device(device) if isinstance(device, str) else device
-    local = Path(name).is_dir()
+    local = check_text_name(name, random)
     name = str(Path(name).resolve()) if local else name
     try:
-        tokenizer = AutoTokenizer.from_pretrained(name)
+        tokenizer = _tokenizer(name)
+        config = _text_config(name, local)
         if random:
             with _seeded(RANDOM_SEED):
-                model = CLIPTextModelWithProjection(CLIPTextConfig.from_pretrained(name))
+                model = CLIPTextModelWithProjection(config)
         else:
-            model = CLIPTextModelWithProjection.from_pretrained(name)
+            model = CLIPTextModelWithProjection.from_pretrained(name, config=config, trust_remote_code=False,
+                                                                use_safetensors=True if local else None)
     except OSError as e:
         raise EncoderWeightsNotFound(
             f"cannot load the CLIP text encoder {name!r} ({e}). Provide it: a directory written by "
@@ -169,12 +284,33 @@ def load_text_encoder(name: str = TEXT_ENCODER_DEFAULT, random: bool = False,
     return TextEncoder(model, tokenizer, identity, device)
 
 
+def check_identity(identity, where: str = "the recorded encoders") -> None:
+    """The encoders a cache or checkpoint records (`{"image": ..., "text": ...}`), their types and sources,
+    before any name in it is used; refused in one line naming the key."""
+    def need(ok: bool, key: str, value) -> None:
+        if not ok:
+            raise EncoderNameError(f"{where}: {key} {value!r} is not valid")
+
+    need(isinstance(identity, dict), "encoders", type(identity).__name__)
+    for part, sources in (("image", IMAGE_SOURCES), ("text", TEXT_SOURCES)):
+        entry = identity.get(part)
+        need(isinstance(entry, dict), part, entry)
+        need(isinstance(entry.get("name"), str), f"{part}.name", entry.get("name"))
+        need(entry.get("source") in sources, f"{part}.source", entry.get("source"))
+        need(isinstance(entry.get("checksum"), str) and entry["checksum"].startswith("sha256:"),
+             f"{part}.checksum", entry.get("checksum"))
+    file = identity["image"].get("file")
+    need(file is None or isinstance(file, str), "image.file", file)
+    need(identity.get("compute_dtype", "auto") in COMPUTE_DTYPES, "compute_dtype", identity.get("compute_dtype"))
+
+
 def load_encoders(identity: dict, device: str | torch.device = "cpu", dtype: str | torch.dtype = "auto",
                   image_weights: Path | None = None, text_encoder: str | None = None,
                   ) -> tuple[ImageEncoder, TextEncoder]:
     """Rebuild the encoders a cache/checkpoint names (`{"image": ..., "text": ...}`) and verify their weights.
     `image_weights` / `text_encoder` stand in for the recorded weights file / text encoder when those have moved
     (another machine); the recorded checksums still decide."""
+    check_identity(identity)
     img, txt = identity["image"], identity["text"]
     if image_weights is None and img.get("file") and not Path(img["file"]).is_file():
         raise EncoderWeightsNotFound(f"the image-encoder weights were recorded at {img['file']}, which does not "
