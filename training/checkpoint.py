@@ -76,6 +76,9 @@ def load_checked(checkpoint: Path, encoders: dict):
     if version not in v2.POLICY_INPUT_VERSIONS:
         raise CheckpointError(f"{checkpoint} was trained on cache schema version {version}; this code reads "
                               f"version {SCHEMA_VERSION}: its inputs would not mean the same")
+    if "encoders" not in meta:
+        raise CheckpointError(f"{checkpoint}: its config.json names no frozen encoders ('encoders'); save it with "
+                              f"stage two")
     theirs, ours = encoder_key(meta["encoders"]), encoder_key(encoders)
     if theirs != ours:
         diff = [f"{part}.{k}: checkpoint {theirs[part].get(k)!r}, cache {ours[part].get(k)!r}"

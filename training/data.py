@@ -85,10 +85,11 @@ def repeat_first(slot: np.ndarray, pad: int) -> None:
 
 def encoder_key(encoders: dict) -> dict:
     """What makes two caches' tokens interchangeable: image model name, weight checksums and widths. Text
-    encoder names are left out on purpose: a local directory's path differs between machines."""
-    image, text = encoders["image"], encoders["text"]
-    return {"image": {k: image[k] for k in ("name", "checksum", "token_dim", "num_tokens")},
-            "text": {k: text[k] for k in ("checksum", "dim")}}
+    encoder names are left out on purpose: a local directory's path differs between machines. A part a record
+    lacks (a stranger's checkpoint) reads as None, so the comparison names it."""
+    image, text = ({**encoders[part]} if isinstance(encoders.get(part), dict) else {} for part in ("image", "text"))
+    return {"image": {k: image.get(k) for k in ("name", "checksum", "token_dim", "num_tokens")},
+            "text": {k: text.get(k) for k in ("checksum", "dim")}}
 
 
 def open_caches(paths: Sequence[Path]) -> list[Cache]:
