@@ -42,7 +42,16 @@ def compare(a: dict, b: dict) -> dict:
         row["p_holm"] = adjusted
     pooled = [{k: sum(rows[t][k] for t in shared) for k in ("successes", "episodes")} for rows in (rows_a, rows_b)]
     return {"suite": a["suite"], "tasks": tasks, "overall": _difference(*pooled),
-            "only_a": sorted(rows_a.keys() - rows_b.keys()), "only_b": sorted(rows_b.keys() - rows_a.keys())}
+            "only_a": sorted(rows_a.keys() - rows_b.keys()), "only_b": sorted(rows_b.keys() - rows_a.keys()),
+            "caveats": {side: _caveat(s) for side, s in (("A", a), ("B", b)) if _caveat(s)}}
+
+
+def _caveat(summary: dict) -> str:
+    """What makes a result's counts less than its plan's: unfinished episodes, and errors counted as failures."""
+    notes = [f"{summary['episodes']}/{summary['planned']} planned episodes finished"] if not summary["complete"] else []
+    if summary["errors"]:
+        notes.append(f"{summary['errors']} ended in an error, counted as failures")
+    return "; ".join(notes)
 
 
 def _difference(a: dict, b: dict) -> dict:
@@ -85,4 +94,5 @@ def format_comparison(result: dict, name_a: str, name_b: str) -> str:
     for side, only in (("A", result["only_a"]), ("B", result["only_b"])):
         if only:
             lines.append(f"only {side} holds tasks {', '.join(map(str, only))}: left out of the comparison")
+    lines += [f"{side}: {caveat}" for side, caveat in result["caveats"].items()]
     return "\n".join(lines)

@@ -54,8 +54,8 @@ def fisher_exact(successes_a: int, n_a: int, successes_b: int, n_b: int) -> floa
 
 def holm(pvalues: list[float]) -> list[float]:
     """Holm's step-down adjustment: p-values that may each be compared with ALPHA while the chance of calling any
-    true null beyond noise stays at most ALPHA (per-task tests of a 10-task suite would otherwise flag one task in
-    about 40% of comparisons of two identical policies)."""
+    true null beyond noise stays at most ALPHA (unadjusted, ten per-task tests at 0.05 would flag some task in up to
+    1 - 0.95^10 = 40% of comparisons of two identical policies)."""
     order = sorted(range(len(pvalues)), key=pvalues.__getitem__)
     adjusted, running = [0.0] * len(pvalues), 0.0
     for rank, i in enumerate(order):

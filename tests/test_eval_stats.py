@@ -102,8 +102,11 @@ def test_compare_tests_each_task_and_the_pooled_rate():
 
 def test_compare_refuses_other_suites_and_names_tasks_only_one_holds():
     a = _summary({0: 5, 3: 5}, episodes=10)
-    b = {**a, "tasks": a["tasks"][:1]}
-    assert "only A holds tasks 3" in format_comparison(compare(a, b), "A", "B")
+    b = {**a, "tasks": a["tasks"][:1], "complete": False, "episodes": 10, "errors": 2}
+    text = format_comparison(compare(a, b), "A", "B")
+    assert "only A holds tasks 3" in text
+    assert "B: 10/20 planned episodes finished; 2 ended in an error, counted as failures" in text
+    assert "A: " not in text.split("only A")[1]  # A is complete and error-free: no caveat
     with pytest.raises(ConfigError, match="different suites"):
         compare(a, {**a, "suite": "libero_goal"})
 
