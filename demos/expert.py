@@ -34,7 +34,9 @@ class GraspPlan:
 
 
 class PickPlaceExpert:
-    """Closed-loop expert for "pick up <obj> and place it on <target>" (LIBERO's obj_of_interest pair)."""
+    """Closed-loop expert for "pick up <obj> and place it on <target>" (a BDDL goal On(obj, target)); the target
+    is an object or a fixture's region (a site such as the stove's cook region or the cabinet's top side), whose
+    position the caller reads from the simulator at every step."""
 
     def __init__(self, pick_object: str, place_target: str, plan: GraspPlan = GraspPlan()):
         self.pick_object, self.place_target, self.plan = pick_object, place_target, plan
@@ -45,10 +47,10 @@ class PickPlaceExpert:
     def phase(self) -> str:
         return PHASES[self.phase_index]
 
-    def act(self, obs: dict) -> np.ndarray:
+    def act(self, obs: dict, target: np.ndarray) -> np.ndarray:
+        """The action (7,) from observation `obs` with the place target at world position `target` (3,)."""
         eef = obs["robot0_eef_pos"]
         obj = obs[f"{self.pick_object}_pos"]
-        target = obs[f"{self.place_target}_pos"]
         p = self.plan
         grasp_point = obj + np.array([0.0, p.grasp_offset_y, p.grasp_height])
         # Once grasped, move the eef so that the object (not the eef) ends up over the target.

@@ -54,12 +54,18 @@ class Rollout:
 
 
 def pick_and_place_objects(env: LiberoEnv) -> tuple[str, str]:
-    """(object, target) of a task whose goal is a single On(object, target), as all of libero_spatial."""
+    """(object, target) of a task whose BDDL goal is a single On(object, target): all of libero_spatial, the
+    bowl's tasks of libero_goal (the stove, the cabinet top, the plate)."""
     goal = env.raw.parsed_problem["goal_state"]
     if len(goal) != 1 or goal[0][0] != "on":
         raise NotImplementedError(f"{env.task.name}: the scripted expert handles a single On(a, b) goal, "
                                   f"not {goal}")
     return goal[0][1], goal[0][2]
+
+
+def place_position(env: LiberoEnv, name: str) -> np.ndarray:
+    """World position (3,) of a BDDL goal's object or fixture region (a region is a MuJoCo site)."""
+    return np.array(env.raw.object_states_dict[name].get_geom_state()["pos"])
 
 
 def action_noise_seed(seed: int, task_index: int, init_index: int) -> list[int]:
@@ -79,7 +85,7 @@ def rollout(env: LiberoEnv, init_index: int, plan: GraspPlan, *, noise: float = 
     sim_states: list[np.ndarray] = []
     rewards, success_at, steps_left = [], None, max_steps or env.max_steps
     while steps_left > 0:
-        action = expert.act(obs)
+        action = expert.act(obs, place_position(env, expert.place_target))
         executed = action.copy()
         if noise > 0:
             executed[:3] = np.clip(action[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from demos.expert import GraspPlan, PickPlaceExpert
-from demos.record import DemoDataConfig, action_noise_seed, pick_and_place_objects, rollout, write_task_file
+from demos.record import (DemoDataConfig, action_noise_seed, pick_and_place_objects, place_position, rollout,
+                          write_task_file)
 from pipeline.sources.libero_hdf5 import LiberoFile
 from simulator import LiberoEnv, frames_from_obs, state_from_obs
 
@@ -90,7 +91,8 @@ def test_first_recorded_frame_is_the_evaluators_first_frame_and_labels_are_clean
     path, _ = recorded
     with LiberoEnv("libero_spatial", 0) as evaluator_env:  # a fresh env, as an evaluator worker builds it
         obs = evaluator_env.reset(3)
-        clean_first_action = PickPlaceExpert(*pick_and_place_objects(evaluator_env), GraspPlan()).act(obs)
+        expert = PickPlaceExpert(*pick_and_place_objects(evaluator_env), GraspPlan())
+        clean_first_action = expert.act(obs, place_position(evaluator_env, expert.place_target))
     with h5py.File(path, "r") as f:
         g = f["data/demo_0"]
         frames, state = frames_from_obs(obs), state_from_obs(obs)
