@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import shutil
 import subprocess
 import sys
@@ -22,6 +23,7 @@ import pytest
 from cache_schemas import v1
 
 ROOT = Path(__file__).parents[1]
+COMMAND_TIMEOUT_S = 300  # a command that hangs fails the test instead of the suite
 RSS_BOUND_MB = 400  # peak resident memory of a command above its process's at its start (modules imported)
 
 SERVER = r"""
@@ -76,6 +78,9 @@ class Server:
                                           "stderr": str(err), "rss": str(rss),
                                           "plant": [[str(a), str(b)] for a, b in plant]}) + "\n")
         self.proc.stdin.flush()
+        if not select.select([self.proc.stdout], [], [], COMMAND_TIMEOUT_S)[0]:
+            self.proc.kill()
+            pytest.fail(f"{args[0]} did not finish in {COMMAND_TIMEOUT_S} s")
         reply = json.loads(self.proc.stdout.readline())
         text, start_kb = out.read_text() + err.read_text(), int(rss.read_text())
         for p in (out, err, rss):
@@ -419,6 +424,17 @@ def test_hostile_input_is_refused_in_one_line(name, server, world, tmp_path):
     assert rss_mb < RSS_BOUND_MB, f"{name}: peak RSS {rss_mb:.0f} MB above the baseline"
 
 
+@pytest.mark.parametrize("name", ["manifest: a JSON list", "manifest: encoders {}", "episodes.parquet: garbage",
+                                  "episodes.parquet: an episode twice", "shard: zarr.json garbage"])
+def test_inspect_reports_a_hostile_cache_as_invalid_in_one_line(name, server, world, tmp_path):
+    """`worlddit inspect` answers a cache it cannot open with one INVALID line (its report), exit code 1."""
+    args, expected, _, _ = CASES[name](world, tmp_path)
+    rc, text, rss_mb = server.run(["inspect", args[args.index("--cache") + 1]], tmp_path)
+    invalid = [line for line in text.splitlines() if line.startswith("INVALID:")]
+    assert rc == 1 and len(invalid) == 1 and expected in invalid[0] and "Traceback" not in text, text[-3000:]
+    assert rss_mb < RSS_BOUND_MB
+
+
 @pytest.mark.parametrize("name, expected", [("auto_map", "auto_map"), ("hub scheme", "not a registered timm"),
                                             ("path escape", "plain owner/name hub id")])
 def test_a_checkpoints_encoder_names_are_checked_before_loading(world, tmp_path, name, expected):
@@ -471,6 +487,7 @@ def test_overwrite_removes_only_the_caches_own_entries(server, world, tmp_path):
 def test_report(world):
     """Prints the counts (run with -s): inputs tried, refused cleanly, the worst peak memory."""
     if RESULTS:
-        worst = max(RESULTS, key=RESULTS.get)
-        print(f"\nhostile inputs: {len(RESULTS)} tried, peak RSS worst {RESULTS[worst]:.0f} MB above the "
-              f"baseline ({worst})")
+        ranked = sorted(RESULTS, key=RESULTS.get, reverse=True)
+        print(f"\nhostile inputs: {len(RESULTS)} tried; peak RSS above each command's start: median "
+              f"{np.median(list(RESULTS.values())):.0f} MB, worst " +
+              ", ".join(f"{RESULTS[k]:.0f} MB ({k})" for k in ranked[:4]))
