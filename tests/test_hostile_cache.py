@@ -491,3 +491,17 @@ def test_report(world):
         print(f"\nhostile inputs: {len(RESULTS)} tried; peak RSS above each command's start: median "
               f"{np.median(list(RESULTS.values())):.0f} MB, worst " +
               ", ".join(f"{RESULTS[k]:.0f} MB ({k})" for k in ranked[:4]))
+
+
+def test_build_records_from_before_the_marker_are_still_caches(world):
+    """A record without the schema marker is this project's when it has every key of its types, and a rerun of
+    the same configuration continues it."""
+    from cache_schemas.validate import is_build_record
+    from pipeline.build import _same_build
+
+    record = json.loads((world["own"] / v1.BUILD_CONFIG).read_text())
+    old = {k: v for k, v in record.items() if k != "schema"}
+    assert is_build_record(record) and is_build_record(old) and _same_build(old, record)
+    assert not is_build_record({k: v for k, v in old.items() if k != "options"})
+    assert not is_build_record({**old, "sources": "all of them"})
+    assert not is_build_record({**record, "schema": "another-tool"}) and not _same_build(None, record)
