@@ -121,7 +121,9 @@ def own_entries(out: Path) -> list[Path]:
         (found if is_own_text(out / v1.TEXT) else foreign).append(out / v1.TEXT)
     found += _temporaries(out, FILES, directories=False) + _temporaries(out, (v1.TEXT,), directories=True)
     shards = out / v1.SHARDS
-    if shards.is_dir():
+    if shards.exists() and not shards.is_dir():
+        foreign.append(shards)
+    elif shards.is_dir():
         for p in sorted(shards.iterdir()):
             if SHARD_NAME.fullmatch(p.name):
                 refuse_link(p)

@@ -315,6 +315,8 @@ CASES = {
     "overwrite: user's Zarr store at a shard name": _overwrite_with(
         lambda c, tmp: (c / "shards" / "00042.zarr").mkdir() or write_json(
             c / "shards" / "00042.zarr" / "zarr.json", {"zarr_format": 3, "node_type": "group"}), "00042.zarr"),
+    "overwrite: shards a file": _overwrite_with(
+        lambda c, tmp: shutil.rmtree(c / "shards") or (c / "shards").write_text("my list"), "shards: not an entry"),
     "overwrite: shards/ a link": _overwrite_with(lambda c, tmp: _link(c, "shards", tmp), "symbolic link"),
     "overwrite: manifest.json a link": _overwrite_with(lambda c, tmp: _link(c, "manifest.json", tmp),
                                                       "symbolic link"),
