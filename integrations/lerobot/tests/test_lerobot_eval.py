@@ -1,5 +1,6 @@
 """`lerobot-eval --policy.path=DIR` runs an exported tiny checkpoint for one short episode of libero_spatial task 0
-on this project's simulator package, through the init-state shim (`worlddit lerobot-libero-config`), unpatched."""
+on this project's simulator package, through the init-state shim (`worlddit lerobot-libero-config`), unpatched,
+and executes the actions this project's own loop executes in its simulator on the same init state."""
 
 from __future__ import annotations
 
@@ -9,28 +10,80 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from evaluation.agent import Agent
 from evaluation.lerobot_libero import write_libero_config
+from evaluation.results import Episode
+from model.io import load_policy
+from pipeline.encoders import load_encoders
+from simulator import LiberoEnv, frames_from_obs, state_from_obs
 from simulator.protocol import CAMERA_SIZE
 
-STEPS = 6
+SUITE, STEPS, TOLERANCE = "libero_spatial", 6, 1e-6
+
+
+# lerobot-eval's own main, with the actions the plugin hands it logged (its --eval.recording cannot record
+# LIBERO's nested observations in LeRobot 0.6.1: feature names with '/').
+DRIVER = """
+import json, sys
+from lerobot.scripts import lerobot_eval
+from lerobot_policy_worlddit.modeling_worlddit import WorldDiTPolicy
+log, select = [], WorldDiTPolicy.select_action
+def logged(self, batch, **kwargs):
+    action = select(self, batch, **kwargs)
+    log.append(action.tolist())
+    return action
+WorldDiTPolicy.select_action = logged
+out, sys.argv = sys.argv[1], ["lerobot-eval", *sys.argv[2:]]
+try:
+    lerobot_eval.main()
+finally:
+    open(out, "w").write(json.dumps(log))
+"""
+
+
+def lerobot_eval(exported: Path, out: Path, shim: Path) -> tuple[dict, np.ndarray]:
+    """One episode of task 0 (init state 0) -> (eval_info.json, the (steps, 7) actions it executed)."""
+    args = [f"--policy.path={exported}", "--policy.device=cpu", f"--policy.suite={SUITE}", "--env.type=libero",
+            f"--env.task={SUITE}", "--env.task_ids=[0]", f"--env.observation_height={CAMERA_SIZE}",
+            f"--env.observation_width={CAMERA_SIZE}", f"--env.episode_length={STEPS}", "--eval.n_episodes=1",
+            "--eval.batch_size=1", "--seed=0", f"--output_dir={out}"]
+    env = {**os.environ, "LIBERO_CONFIG_PATH": str(shim), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    log = out.parent / "actions.json"
+    result = subprocess.run([sys.executable, "-c", DRIVER, str(log), *args], env=env, capture_output=True, text=True,
+                            timeout=850)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    return json.loads((out / "eval_info.json").read_text()), np.array(json.loads(log.read_text()))[:, 0]
+
+
+def native_actions(checkpoint: Path, task) -> np.ndarray:
+    """`worlddit eval`'s loop for the same episode: this project's simulator, observation functions and Agent."""
+    policy, meta = load_policy(checkpoint, "cpu")
+    image, text = load_encoders(meta["encoders"], "cpu", meta["encoders"]["compute_dtype"])
+    agent = Agent(policy, image, text, torch.device("cpu"))
+    agent.start(0, meta["cache"]["instructions"][task.name], Episode(SUITE, 0, task.name, task.language, 0).seed(0))
+    actions = []
+    with LiberoEnv(SUITE, 0) as env:
+        obs = env.reset(0)
+        for _ in range(STEPS):
+            state = state_from_obs(obs)
+            agent.observe({0: {**frames_from_obs(obs), "ee": state["ee"], "gripper": state["gripper"]}})
+            actions.append(agent.act([0])[0][0])
+            obs, _, done, _ = env.step(actions[-1])
+            if done:
+                break
+    return np.stack(actions)
 
 
 @pytest.mark.timeout(900)
-def test_one_episode_of_lerobot_eval(exported, tmp_path):
-    shim = write_libero_config(tmp_path / "libero", suites=["libero_spatial"])
-    out = tmp_path / "eval"
-    command = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={exported}", "--policy.device=cpu",
-               "--policy.suite=libero_spatial",
-               "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]",
-               f"--env.observation_height={CAMERA_SIZE}", f"--env.observation_width={CAMERA_SIZE}",
-               f"--env.episode_length={STEPS}", "--eval.n_episodes=1", "--eval.batch_size=1", "--seed=0",
-               f"--output_dir={out}"]
-    env = {**os.environ, "LIBERO_CONFIG_PATH": str(shim), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=850)
-    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
-    info = json.loads((out / "eval_info.json").read_text())
-    (task,) = info["per_task"]
-    assert (task["task_group"], task["task_id"], len(task["metrics"]["successes"])) == ("libero_spatial", 0, 1)
-    assert info["overall"]["n_episodes"] == 1
+def test_one_episode_of_lerobot_eval_executes_the_native_actions(exported, checkpoint, task, tmp_path):
+    info, executed = lerobot_eval(exported, tmp_path / "eval", write_libero_config(tmp_path / "libero", [SUITE]))
+    (result,) = info["per_task"]
+    assert (result["task_group"], result["task_id"], len(result["metrics"]["successes"])) == (SUITE, 0, 1)
+    want = native_actions(checkpoint, task)
+    assert executed.shape == want.shape == (STEPS, 7)
+    assert np.abs(executed - want).max() <= TOLERANCE
+    assert np.abs(np.diff(want[:, :6], axis=0)).max() > 1e-3  # not a constant action
