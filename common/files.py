@@ -106,5 +106,8 @@ def atomic_write_json(path: Path, data, indent: int = 2, sort_keys: bool = False
 
 def sha256_file(path: Path) -> str:
     """'sha256:<hex>' of a file's bytes."""
+    digest = hashlib.sha256()
     with open(path, "rb") as f:
-        return "sha256:" + hashlib.file_digest(f, "sha256").hexdigest()
+        for block in iter(lambda: f.read(1 << 20), b""):  # hashlib.file_digest needs Python 3.11
+            digest.update(block)
+    return "sha256:" + digest.hexdigest()
