@@ -139,8 +139,10 @@ def summarize(plan: list[Episode], results: list[EpisodeResult]) -> dict:
         row["wilson95"] = wilson_interval(row["successes"], row["episodes"])
     rates = [row["success_rate"] for row in per_task.values() if row["success_rate"] is not None]
     successes = sum(r.success for r in done)
+    suite = plan[0].suite if plan else None
     return {
-        "suite": plan[0].suite if plan else None,
+        "suite": suite,
+        **_suite_names(suite),
         "planned": len(plan),
         "episodes": len(done),
         "complete": len(done) == len(plan),
@@ -159,6 +161,14 @@ def format_rate(rate: Optional[float], interval: Optional[tuple[float, float]]) 
     return f"{100 * rate:5.1f}% [{100 * interval[0]:4.1f}, {100 * interval[1]:5.1f}]"
 
 
+def _suite_names(suite: Optional[str]) -> dict:
+    """The base suite and the perturbation (None for the five suites) a summary names."""
+    from simulator.tasks import eval_suites
+
+    info = eval_suites().get(suite) if suite else None
+    return {"base_suite": info.base if info else suite, "perturbation": info.perturbation if info else None}
+
+
 def format_table(summary: dict) -> str:
     lines = [f"{'task':>4}  {'success [95% interval]':<22}  {'done':>9}  {'errors':>6}  name", "-" * 88]
     for row in summary["tasks"]:
@@ -167,7 +177,10 @@ def format_table(summary: dict) -> str:
     pooled = "" if summary["wilson95"] is None else \
         f" (95% interval {100 * summary['wilson95'][0]:.1f}..{100 * summary['wilson95'][1]:.1f}%)"
     mean = "-" if summary["mean_success_rate"] is None else f"{100 * summary['mean_success_rate']:.1f}%"
-    lines += ["-" * 88, f"{summary['suite']}: mean success {mean}{pooled} over {len(summary['tasks'])} tasks, "
+    name = summary["suite"]
+    if summary.get("perturbation"):
+        name += f" (perturbation {summary['perturbation']} of {summary['base_suite']})"
+    lines += ["-" * 88, f"{name}: mean success {mean}{pooled} over {len(summary['tasks'])} tasks, "
                         f"{summary['episodes']}/{summary['planned']} episodes, {summary['errors']} errors"]
     if summary["errors"]:
         lines.append(f"{summary['errors']} episodes ended in an error and count as failures; --resume runs them again")

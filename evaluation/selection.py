@@ -26,7 +26,7 @@ from evaluation.runner import EvalConfig, evaluate
 from evaluation.stats import wilson_interval
 from evaluation.workers import EnvFactory, SimulatorEnv
 from model.io import CHECKPOINTS, CONFIG
-from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK
+from simulator.protocol import ENSEMBLE_K
 
 SELECTION_INIT_STATES = 30  # per task: the paper's 300 of its 500 episodes on a 10-task suite
 STAGES, HELD_OUT, SETTINGS, REPORT = "selection", "held_out", "selection_config.json", "selection.json"
@@ -183,10 +183,14 @@ def _interval(counts: dict) -> Optional[tuple[float, float]]:
 
 
 def _settings(config: SelectionConfig) -> dict:
-    if not 1 <= config.selection_init_states < INIT_STATES_PER_TASK:
+    from simulator.tasks import init_state_count
+
+    available = init_state_count(config.suite)  # 50, or 10 in some perturbation suites
+    if not 1 <= config.selection_init_states < available:
         raise ConfigError(f"--selection-init-states {config.selection_init_states}: choose "
-                          f"1..{INIT_STATES_PER_TASK - 1}, leaving init states to hold out")
-    rest = INIT_STATES_PER_TASK - config.selection_init_states
+                          f"1..{available - 1} ({config.suite} has {available} init states per task), leaving "
+                          f"init states to hold out")
+    rest = available - config.selection_init_states
     held_out = rest if config.held_out_init_states is None else config.held_out_init_states
     if not 1 <= held_out <= rest:
         raise ConfigError(f"--held-out-init-states {held_out}: choose 1..{rest} (the init states after the "

@@ -224,6 +224,9 @@ def check(tasks: list[tuple[str, int]], init_states: int = FINGERPRINT_INIT_STAT
                        compare(record["tasks"], settled, inits), time.monotonic() - started)
 
 
+_PRECHECKED: dict[tuple, CheckReport] = {}
+
+
 def precheck(suite: str, tasks: list[int], allow_drift: bool, workers: int = 1) -> dict:
     """The cheap check `worlddit eval` runs before its first episode: the first init state of each evaluated
     task that has a reference (the five suites' tasks; a perturbation suite's scenes have none), and of the
@@ -233,7 +236,10 @@ def precheck(suite: str, tasks: list[int], allow_drift: bool, workers: int = 1) 
     checked = [(suite, t) for t in tasks if suite in SUITES]
     if CANARY not in checked:
         checked.append(CANARY)
-    report = check(checked, init_states=1, workers=workers)
+    key = tuple(checked)
+    if key not in _PRECHECKED:  # settling is deterministic: `select` checks once for all its stages
+        _PRECHECKED[key] = check(checked, init_states=1, workers=workers)
+    report = _PRECHECKED[key]
     record = report.as_record() | {"allowed_drift": bool(allow_drift)}
     drifts = report.drifts
     if drifts and not allow_drift:

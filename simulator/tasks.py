@@ -141,3 +141,8 @@ def init_states(suite: str, task_index: int) -> np.ndarray:
     if states.ndim != 2 or len(states) < needed:
         raise ConfigError(f"{suite} task {task_index}: expected ({needed}+, D) init states, got {states.shape}")
     return states[:INIT_STATES_PER_TASK]
+
+
+def init_state_count(suite: str) -> int:
+    """Init states per task of `suite` (its tasks all ship the same number)."""
+    return len(init_states(suite, 0))

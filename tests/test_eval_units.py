@@ -320,3 +320,44 @@ def test_recordings_of_an_episode_that_ends_in_an_error(tmp_path):
     assert metadata.metadata["instruction"] == "open the drawer" and metadata.metadata["init_index"] == "7"
     assert topics.count("/camera/primary") == 3 and topics.count("/predicted_chunk") == 1
     assert topics[-1] == "/outcome"
+
+
+# ---- perturbation suites: their base suite's protocol, their own words ---------------------------------------
+def test_perturbation_suite_keeps_its_own_words_and_a_base_suite_the_trained_ones():
+    from evaluation.runner import instructed_as_trained
+    from simulator.tasks import list_tasks
+
+    meta = {"cache": {"instructions": {"put_the_bowl_on_the_stove": "put the bowl on the stove (trained words)"}}}
+    base = instructed_as_trained(plan_episodes("libero_goal", list_tasks("libero_goal")[1:2], 0, 1), meta)
+    lan = instructed_as_trained(plan_episodes("libero_goal_lan", list_tasks("libero_goal_lan")[1:2], 0, 1), meta)
+    assert base[0].language == "put the bowl on the stove (trained words)"
+    assert lan[0].task_name == base[0].task_name and lan[0].language == "place the bowl on the stove"
+
+
+def test_perturbation_suite_summary_names_base_and_perturbation():
+    from simulator.tasks import list_tasks
+
+    plan = plan_episodes("libero_spatial_with_mug", list_tasks("libero_spatial_with_mug")[:1], 0, 2)
+    summary = summarize(plan, [EpisodeResult.of(plan[0], True, 10, 1.0)])
+    assert (summary["base_suite"], summary["perturbation"]) == ("libero_spatial", "with_mug")
+    assert "libero_spatial_with_mug (perturbation with_mug of libero_spatial)" in format_table(summary)
+    plain = summarize(plan_episodes("libero_spatial", list_tasks("libero_spatial")[:1], 0, 1), [])
+    assert (plain["base_suite"], plain["perturbation"]) == ("libero_spatial", None)
+
+
+def test_eval_settings_follow_the_suite(tmp_path, monkeypatch):
+    """A perturbation suite inherits its base suite's max steps; one with 10 init states per task evaluates all
+    10 by default and refuses a range past them in one line."""
+    import evaluation.runner as runner
+
+    monkeypatch.setattr(runner, "sha256_file", lambda path: "sha256:0")
+    config = runner.EvalConfig(checkpoint=tmp_path, suite="libero_spatial_with_milk", out=tmp_path / "out")
+    settings = runner._settings(config)
+    assert settings["max_steps"] == 220 and settings["episodes_per_task"] == 10
+    assert runner._settings(runner.EvalConfig(checkpoint=tmp_path, suite="libero_goal_lan", out=tmp_path,
+                                              first_init=40))["episodes_per_task"] == 10
+    with pytest.raises(ConfigError, match=r"init states 5\.\.14 outside 0\.\.9 \(libero_spatial_with_milk has 10"):
+        runner._settings(runner.EvalConfig(checkpoint=tmp_path, suite="libero_spatial_with_milk", out=tmp_path,
+                                           first_init=5, episodes_per_task=10))
+    with pytest.raises(ConfigError, match="unknown suite"):
+        runner._settings(runner.EvalConfig(checkpoint=tmp_path, suite="libero_goal_nonsense", out=tmp_path))
