@@ -415,16 +415,25 @@ def eval_(
                                         "joins the N folders."),
     allow_sim_drift: bool = typer.Option(False, help="Run even when the installed simulator does not reproduce "
                                          "LIBERO's init states; recorded in the summary."),
+    instruct_as: Optional[int] = typer.Option(None, help="Language probe: every episode gets this task's "
+                                              "instruction and ends at its goal; its own task's goal is scored too."),
+    instruction: Optional[str] = typer.Option(None, help="Language probe: every episode gets this instruction "
+                                              "(e.g. an unrelated one)."),
+    zero_text: bool = typer.Option(False, "--zero-text", help="Language probe: the policy's text tokens are zeros."),
+    score_tasks: Optional[str] = typer.Option(None, help="Language probe: these tasks' goals (same scene) are "
+                                              "checked in every episode too, e.g. 1,4,8 (goals.jsonl)."),
 ) -> None:
     """Stage three: closed-loop LIBERO rollouts, success per task and suite mean with 95% intervals (torchrun
     splits episodes across GPUs, --shard across machines)."""
+    from evaluation.language_probe import InstructionProbe
     from evaluation.runner import EvalConfig, evaluate
 
     evaluate(EvalConfig(checkpoint=checkpoint, suite=suite, out=out, video=video, mcap=mcap, resume=resume,
                         allow_sim_drift=allow_sim_drift, **_given(
         tasks=_ints(tasks), episodes_per_task=episodes_per_task, first_init=first_init, num_envs=num_envs,
         max_steps=max_steps, device=device, ensemble_k=ensemble_k, image_weights=image_weights,
-        text_encoder=text_encoder, seed=seed, shard_index=shard and shard[0], shard_count=shard and shard[1])))
+        text_encoder=text_encoder, seed=seed, shard_index=shard and shard[0], shard_count=shard and shard[1],
+        probe=InstructionProbe.of(instruct_as, instruction, zero_text, _ints(score_tasks)))))
 
 
 @app.command("eval-merge")

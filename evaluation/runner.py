@@ -22,6 +22,7 @@ from common.errors import ConfigError, UserError
 from common.files import atomic_write_json, sha256_file
 from common.records import refuse_other_settings
 from evaluation.agent import Agent
+from evaluation.language_probe import InstructionProbe
 from evaluation.recording import open_recorders
 from evaluation.results import (RESULTS, SETTINGS, SUMMARY, Episode, EpisodeResult, ResultsLog, format_table,
                                 plan_episodes, shard, summarize)
@@ -31,7 +32,7 @@ from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, MAX_POLICY_STEP
 
 # Settings that change what an episode's result means, or which episodes a folder holds: a resumed run must use
 # the same ones, and so must the shards `eval-merge` joins (with the plan's own settings, PLAN_KEYS).
-RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k", "seed", "shard_index", "shard_count")
+RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k", "seed", "shard_index", "shard_count", "probe")
 PLAN_KEYS = ("tasks", "first_init", "episodes_per_task")
 
 
@@ -58,6 +59,7 @@ class EvalConfig:
     shard_index: int = 0  # this job's share of the plan (`--shard I/N`): episodes I, I + N, I + 2N, ...
     shard_count: int = 1  # N: jobs (machines) the plan is split across; `eval-merge` joins their folders
     allow_sim_drift: bool = False  # run even when the installed simulator does not reproduce LIBERO's init states
+    probe: Optional[InstructionProbe] = None  # what the instruction does (evaluation/language_probe.py)
     reply_timeout_s: float = field(default=600.0, repr=False)  # a worker silent this long is replaced
 
 
@@ -188,8 +190,13 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         image_encoder, text_encoder = load_encoders(meta["encoders"], device,
                                                     meta["encoders"].get("compute_dtype", "auto"),
                                                     config.image_weights, config.text_encoder)
+        probe = config.probe
+        if probe is not None:  # the language probe: its text tokens, its goal-scoring environment and instruction
+            text_encoder, env_factory = probe.text_encoder(text_encoder), probe.env_factory()
         agent = Agent(policy, image_encoder, text_encoder, device, ensemble_k=config.ensemble_k)
         todo = instructed_as_trained(todo, meta)
+        if probe is not None:
+            todo = probe.instruct(todo, meta)
         with EnvPool(min(config.num_envs, len(todo)), env_factory, config.reply_timeout_s) as pool, \
                 _Progress(len(todo), rank, world_size) as progress:
             def on_result(result: EpisodeResult) -> None:
@@ -197,7 +204,8 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
                 progress.update(result)
 
             run_episodes(todo, agent, pool, settings["max_steps"], on_result,
-                         lambda episode: open_recorders(out, episode, config.video, config.mcap), seed=config.seed)
+                         lambda episode: open_recorders(out, episode, config.video, config.mcap) + (
+                             [probe.recorder(out, episode)] if probe is not None else []), seed=config.seed)
     _barrier(world_size)
     if world_size > 1:
         torch.distributed.destroy_process_group()
@@ -208,6 +216,8 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         summary["shard"] = f"{config.shard_index}/{config.shard_count}"
     atomic_write_json(out / SUMMARY, summary)
     print(format_table(summary))
+    if config.probe is not None:
+        summary["probe"] = config.probe.summarize(out, plan)
     return summary
 
 
