@@ -10,7 +10,7 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint cache inspect train pretrain finetune eval params demo bench gpu-check
+.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-language demo-language-probe bench gpu-check
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -81,6 +81,9 @@ DEMO_SEED       ?= 0
 # DEMO_TRAIN_FLAGS="--loss-reduction sum" (the runs of docs/DEMO_RESULTS.md's ablation tables).
 DEMO_CACHE_FLAGS ?=
 DEMO_TRAIN_FLAGS ?=
+# DEMO_OBJECTIVE=action-only: the world objective's ablation (the RGB loss weighted 0; `worlddit train --objective`),
+# in its own DEMO folder, e.g. `make demo DEMO=demo_action_only DEMO_OBJECTIVE=action-only DEMO_SEED=1`.
+DEMO_OBJECTIVE  ?=
 # Recording workers and evaluation environments: one per core of this machine (training uses the GPU if any).
 DEMO_CORES      := $(shell nproc 2>/dev/null || echo 2)
 DEMO_WORKERS    ?= $(DEMO_CORES)
@@ -120,12 +123,43 @@ demo:
 	@echo "== 4/6 stage two: train"
 	$(WORLDDIT) train $(foreach s,$(DEMO_SETS),--cache $(DEMO)/cache_$(s)) \
 	    --out $(DEMO)/run --preset demo --seed $(DEMO_SEED) \
-	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) $(DEMO_TRAIN_FLAGS) --resume
+	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) \
+	    $(if $(DEMO_OBJECTIVE),--objective $(DEMO_OBJECTIVE)) $(DEMO_TRAIN_FLAGS) --resume
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
 	$(DEMO_EVAL) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
 	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
 	$(DEMO_EVAL) --first-init 0 --episodes-per-task $(DEMO_SEEN) --out $(DEMO)/eval_seen
 	@echo "videos: $(DEMO)/eval_heldout/videos/"
+
+# ---- the language demo: one policy, three goals in one scene, chosen by the words alone ------------------------
+# libero_goal's ten tasks share one scene; tasks 1, 4 and 8 move the same bowl to the stove, the cabinet top and the
+# plate. `make demo` with other defaults: the three tasks recorded, cached and trained together into one policy,
+# each evaluated on its held-out init states (eval_heldout/summary.json, per task). `make demo-language-probe` then
+# measures on that policy what the instruction does (docs/DEMO_RESULTS.md): every task's held-out init states with
+# each other task's instruction, with the text tokens zeroed and with an unrelated instruction, each episode
+# scored by all three tasks' goals (language_summary.json in each probe folder). Every step resumes.
+LANGUAGE_DEMO      ?= demo_language_out
+LANGUAGE_TASKS     ?= 1,4,8
+LANGUAGE_UNRELATED ?= pick up the alphabet soup and place it in the basket
+comma := ,
+LANGUAGE_EVAL      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --suite libero_goal \
+                     --num-envs $(DEMO_EVAL_ENVS) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) \
+                     --score-tasks $(LANGUAGE_TASKS) --resume
+
+demo-language:
+	@gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
+	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
+	      "$$(( 240 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 80 / $(DEMO_CORES) )) minutes (about 210 on 2 CPU cores;" \
+	      "demo-language-probe about 220 / cores more)"
+	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS)
+
+demo-language-probe:
+	for b in $(subst $(comma), ,$(LANGUAGE_TASKS)); do \
+	    others=$$(echo $(LANGUAGE_TASKS) | tr , '\n' | grep -vx $$b | paste -sd, -); \
+	    $(LANGUAGE_EVAL) --tasks $$others --instruct-as $$b --out $(LANGUAGE_DEMO)/probe_instructed_as_$$b || exit 1; done
+	$(LANGUAGE_EVAL) --tasks $(LANGUAGE_TASKS) --zero-text --out $(LANGUAGE_DEMO)/probe_zero_text
+	$(LANGUAGE_EVAL) --tasks $(LANGUAGE_TASKS) --instruction "$(LANGUAGE_UNRELATED)" --out $(LANGUAGE_DEMO)/probe_unrelated
+	@echo "language probe: $(LANGUAGE_DEMO)/probe_*/language_summary.json"
 
 # BENCH_FRAMES=DIR: rendered LIBERO frames (`worlddit demo-frames`) for the cache format's compression figures.
 bench:
