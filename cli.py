@@ -79,6 +79,10 @@ def _ints(csv: Optional[str]) -> Optional[List[int]]:
         raise ConfigError(f"{csv!r}: expected comma-separated integers, e.g. 0,3") from None
 
 
+def _names(csv: Optional[str]) -> Optional[List[str]]:
+    return None if csv in (None, "") else [x.strip() for x in csv.split(",") if x.strip()]
+
+
 def _given(**values):
     """The options the user gave: None means "the config's default", so every default has one source."""
     return {k: v for k, v in values.items() if v is not None}
@@ -106,6 +110,11 @@ def _defined(module: str, name: str):
     """`module.name`, imported when an option is checked rather than when the CLI starts (torch and the
     simulator are slow to import, and `--help` needs neither)."""
     return lambda: getattr(importlib.import_module(module), name)
+
+
+def _eval_suites() -> dict:
+    """The suites `eval` and `select` take: the five and the installed perturbation suites (read when checked)."""
+    return importlib.import_module("simulator.tasks").eval_suites()
 
 
 def _choice(values):
@@ -388,11 +397,13 @@ def probe_inputs(
 def eval_(
     checkpoint: Path = typer.Argument(..., callback=_checkpoint,
                                       help="Policy checkpoint directory, or a run folder (its checkpoints/last)."),
-    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
+    suite: str = typer.Option(..., callback=_choice(_eval_suites), help="LIBERO suite, or an installed "
+                              "LIBERO-PRO perturbation of one (e.g. libero_goal_lan)."),
     out: Path = typer.Option(..., help="Output directory: results.jsonl, summary.json, videos/, mcap/."),
     tasks: Optional[str] = typer.Option(None, help="Comma-separated task indices, e.g. 0,3; default: all."),
     episodes_per_task: Optional[int] = typer.Option(
-        None, help=f"Episodes per task, one per init state (default {INIT_STATES_PER_TASK}: all)."),
+        None, help=f"Episodes per task, one per init state (default: all from --first-init on, "
+                   f"{INIT_STATES_PER_TASK} per task; 10 in some perturbation suites)."),
     first_init: Optional[int] = typer.Option(None, help="First init state index (default 0)."),
     num_envs: Optional[int] = typer.Option(None, help="Simulator worker processes (one batched policy call "
                                            "across them; default 1)."),
@@ -464,7 +475,8 @@ def compare_(
 @app.command("select")
 def select_(
     checkpoints: List[Path] = typer.Argument(..., help="Checkpoint folders, or run folders (all their checkpoints)."),
-    suite: str = typer.Option(..., callback=_choice(SUITES), help="LIBERO suite."),
+    suite: str = typer.Option(..., callback=_choice(_eval_suites), help="LIBERO suite, or an installed "
+                              "LIBERO-PRO perturbation of one (e.g. libero_goal_lan)."),
     out: Path = typer.Option(..., help="Output directory: selection/, held_out/, selection.json."),
     selection_init_states: Optional[int] = typer.Option(
         None, help="The first init states of each task choose the checkpoint (default 30: the paper's 300 of "
@@ -487,6 +499,26 @@ def select_(
                            **_given(selection_init_states=selection_init_states, num_envs=num_envs,
                                     held_out_init_states=held_out_init_states, max_steps=max_steps,
                                     device=device, ensemble_k=ensemble_k, seed=seed)))
+
+
+@app.command("check-sim")
+def check_sim(
+    suites: Optional[str] = typer.Option(None, help="Comma-separated suites (default: the five)."),
+    tasks: Optional[str] = typer.Option(None, help="Comma-separated task indices within each suite; default: all."),
+    init_states: Optional[int] = typer.Option(None, help="The first init states of each task (default: all the "
+                                              "fingerprint holds)."),
+    workers: Optional[int] = typer.Option(None, help="Processes settling tasks side by side (default: the cores)."),
+    fingerprint: Optional[Path] = typer.Option(None, help="Reference to compare with (default: the one shipped)."),
+    report: Optional[Path] = typer.Option(None, help="Also write every object's displacement to this JSON file."),
+    record: bool = typer.Option(False, help="Write the installed simulator's fingerprint to --fingerprint "
+                                "instead of checking (maintainers, after changing the pin)."),
+) -> None:
+    """Does the installed simulator reproduce LIBERO's init states? Settles every task's first init states
+    (physics only) and compares each object's pose with the shipped fingerprint; exits non-zero on any drift."""
+    from simulator.fingerprint import run_check_sim
+
+    run_check_sim(suites=_names(suites), tasks=_ints(tasks), init_states=init_states, workers=workers,
+                  fingerprint=fingerprint, report=report, record=record)
 
 
 @app.command("export-lerobot")

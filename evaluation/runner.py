@@ -28,7 +28,7 @@ from evaluation.results import (RESULTS, SETTINGS, SUMMARY, Episode, EpisodeResu
                                 plan_episodes, shard, summarize)
 from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
 from model.io import WEIGHTS, load_policy
-from simulator.protocol import ENSEMBLE_K, INIT_STATES_PER_TASK, MAX_POLICY_STEPS, SUITES
+from simulator.protocol import ENSEMBLE_K
 
 # Settings that change what an episode's result means, or which episodes a folder holds: a resumed run must use
 # the same ones, and so must the shards `eval-merge` joins (with the plan's own settings, PLAN_KEYS).
@@ -41,10 +41,10 @@ class EvalConfig:
     """`worlddit eval`: which checkpoint, which episodes, what to record."""
 
     checkpoint: Path  # a policy checkpoint folder (the CLI also takes a run folder)
-    suite: str  # LIBERO suite (simulator.protocol.SUITES)
+    suite: str  # LIBERO suite, or an installed perturbation of one (simulator.tasks.eval_suites)
     out: Path  # results.jsonl, summary.json, videos/, mcap/
     tasks: Optional[list[int]] = None  # task indices of the suite; default: every task
-    episodes_per_task: int = INIT_STATES_PER_TASK  # one per init state, from first_init on
+    episodes_per_task: Optional[int] = None  # one per init state from first_init on; default: all the rest
     first_init: int = 0  # the first init state evaluated
     num_envs: int = 1  # simulator worker processes, one batched policy call across them
     max_steps: Optional[int] = None  # policy steps per episode; default: the suite's protocol limit
@@ -237,7 +237,8 @@ def _check_simulator(config: EvalConfig, plan: list[Episode], rank: int, world_s
     record = refusal = None
     if rank == 0:
         try:
-            record = fingerprint.precheck(config.suite, sorted({e.task for e in plan}), config.allow_sim_drift)
+            record = fingerprint.precheck(config.suite, sorted({e.task for e in plan}), config.allow_sim_drift,
+                                          workers=config.num_envs)
         except UserError as e:
             refusal = e
     if world_size > 1:
@@ -253,7 +254,12 @@ def instructed_as_trained(episodes: list[Episode], meta: dict) -> list[Episode]:
     """Each episode with the instruction its task's training data gave it (the checkpoint's task -> instruction
     table): LIBERO's `task.language` and the raw files' `problem_info` word many tasks differently (all of
     libero_spatial's). A task the table lacks (never trained on, or a checkpoint without the table) keeps
-    LIBERO's `task.language`, and is named."""
+    LIBERO's `task.language`, and is named. A perturbation suite's episodes keep their suite's own words: a
+    paraphrase (`_lan`) is the perturbation, and its tasks carry the base tasks' names."""
+    from simulator.tasks import suite_info
+
+    if episodes and suite_info(episodes[0].suite).perturbation is not None:
+        return episodes
     trained = meta.get("cache", {}).get("instructions", {})
     untrained = sorted({e.task_name for e in episodes if e.task_name not in trained})
     if untrained:
@@ -263,11 +269,15 @@ def instructed_as_trained(episodes: list[Episode], meta: dict) -> list[Episode]:
 
 
 def _settings(config: EvalConfig) -> dict:
-    if config.suite not in SUITES:
-        raise ConfigError(f"unknown suite {config.suite!r}; expected one of {', '.join(SUITES)}")
-    last = config.first_init + config.episodes_per_task
-    if config.first_init < 0 or config.episodes_per_task < 1 or last > INIT_STATES_PER_TASK:
-        raise ConfigError(f"init states {config.first_init}..{last - 1} outside 0..{INIT_STATES_PER_TASK - 1}")
+    from simulator.tasks import init_state_count, suite_info
+
+    suite = suite_info(config.suite)  # the five or a perturbation suite; its protocol constants are its base's
+    available = init_state_count(config.suite)  # 50, or 10 in some perturbation suites
+    episodes = config.episodes_per_task if config.episodes_per_task is not None else available - config.first_init
+    last = config.first_init + episodes
+    if config.first_init < 0 or episodes < 1 or last > available:
+        raise ConfigError(f"init states {config.first_init}..{last - 1} outside 0..{available - 1} "
+                          f"({config.suite} has {available} per task)")
     if config.num_envs < 1 or (config.max_steps is not None and config.max_steps < 1):
         raise ConfigError("--num-envs and --max-steps must be >= 1")
     if not 0 <= config.shard_index < config.shard_count:
@@ -277,7 +287,8 @@ def _settings(config: EvalConfig) -> dict:
     settings["weights_sha256"] = sha256_file(Path(config.checkpoint) / WEIGHTS)  # a "last" checkpoint moves on
     settings["out"] = str(config.out)
     settings["image_weights"] = config.image_weights and str(config.image_weights)
-    settings["max_steps"] = config.max_steps or MAX_POLICY_STEPS[config.suite]
+    settings["episodes_per_task"] = episodes
+    settings["max_steps"] = config.max_steps or suite.max_steps
     return settings
 
 
