@@ -507,3 +507,20 @@ def test_build_records_from_before_the_marker_are_still_caches(world):
     assert not is_build_record({k: v for k, v in old.items() if k != "options"})
     assert not is_build_record({**old, "sources": "all of them"})
     assert not is_build_record({**record, "schema": "another-tool"}) and not _same_build(None, record)
+
+
+def test_a_link_planted_at_a_checkpoints_temporary_name_is_refused_not_written_through(tmp_path):
+    """A shared run folder: a link at the name the next checkpoint is written under would send the weights
+    elsewhere; it is refused in one line and the link's target stays empty."""
+    from common.files import UnsafePathError
+    from model.io import CHECKPOINTS, STEP_PREFIX
+    from training.checkpoint import save_checkpoint
+
+    root = tmp_path / "run" / CHECKPOINTS
+    root.mkdir(parents=True)
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (root / f".tmp-{STEP_PREFIX}00000001-{os.getpid()}").symlink_to(victim)
+    with pytest.raises(UnsafePathError, match="temporary name is taken"):
+        save_checkpoint(tmp_path / "run", 1, None, None, {}, {}, keep=2)
+    assert list(victim.iterdir()) == []

@@ -19,6 +19,7 @@ import torch
 
 from cache_schemas import SCHEMA_VERSION, v2
 from common.errors import UserError
+from common.files import make_exclusive_dir
 from model.io import CHECKPOINTS, LAST, STEP_PREFIX, load_policy, save_policy
 from training.data import encoder_key
 
@@ -45,7 +46,7 @@ def save_checkpoint(run_dir: Path, step: int, policy, ema, train_state: dict, me
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"{STEP_PREFIX}{step:08d}"
     tmp = root / f".tmp-{final.name}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    make_exclusive_dir(tmp)  # a link planted at the name is refused, never written through
     save_policy(policy, tmp, meta)
     if ema is not None:
         save_policy(ema.module, tmp / EMA, meta)
