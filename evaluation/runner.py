@@ -27,7 +27,7 @@ from evaluation.recording import open_recorders
 from evaluation.results import (RESULTS, SETTINGS, SUMMARY, Episode, EpisodeResult, ResultsLog, format_table,
                                 plan_episodes, shard, summarize)
 from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
-from model.io import WEIGHTS, load_policy
+from model.io import WEIGHTS, load_policy, read_config
 from simulator.protocol import ENSEMBLE_K
 
 # Settings that change what an episode's result means, or which episodes a folder holds: a resumed run must use
@@ -173,6 +173,7 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     plan = shard(plan_of(settings), config.shard_index, config.shard_count)
     log = ResultsLog(out / RESULTS)
     _check_out_dir(out, log, settings, config.resume)
+    read_config(Path(config.checkpoint))  # a broken checkpoint is refused before the simulator is checked
     simulator = _check_simulator(config, plan, rank, world_size)
     _barrier(world_size)  # every rank has checked the directory before any rank writes to it
     if rank == 0:

@@ -260,7 +260,7 @@ def test_the_simulator_is_checked_once_before_any_episode_and_recorded(checkpoin
 
     calls = []
 
-    def precheck(suite, tasks, allow_drift):
+    def precheck(suite, tasks, allow_drift, workers=1):
         calls.append((suite, tasks, allow_drift))
         return {"versions": {"mujoco": "test"}, "allowed_drift": allow_drift}
 
@@ -274,7 +274,7 @@ def test_the_simulator_is_checked_once_before_any_episode_and_recorded(checkpoin
     class Drift(UserError):
         pass
 
-    def refuse(suite, tasks, allow_drift):
+    def refuse(suite, tasks, allow_drift, workers=1):
         raise Drift(f"{suite} task {tasks[0]}: the bowl settles 6.2 cm from where LIBERO's init state holds it")
 
     monkeypatch.setattr(fingerprint, "precheck", refuse)
@@ -293,7 +293,7 @@ def _unchecked(patch) -> None:
     tests), and the shards' records must then agree with the unsharded run's to the letter."""
     from simulator import fingerprint
 
-    patch.setattr(fingerprint, "precheck", lambda suite, tasks, allow_drift: CHECKED)
+    patch.setattr(fingerprint, "precheck", lambda suite, tasks, allow_drift, workers=1: CHECKED)
 
 
 def _outcomes(out):

@@ -135,7 +135,7 @@ def test_summary_counts_errors_as_failures_and_averages_tasks():
 def test_out_dir_guard(tmp_path):
     log = ResultsLog(tmp_path / "results.jsonl")
     settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01, "seed": 0,
-                "shard_index": 0, "shard_count": 1}
+                "shard_index": 0, "shard_count": 1, "probe": None}
     _check_out_dir(tmp_path, log, settings, resume=False)  # empty: fine
     log.append(_result(0, 0, True))
     with pytest.raises(ConfigError, match="--resume"):
