@@ -15,7 +15,6 @@ import os
 import shutil
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import h5py
@@ -511,21 +510,27 @@ def test_suite_counts(outcomes):
     assert len(CASES) >= 40
 
 
+# Runs a command and prints its peak RSS in kB. A child forked straight from the test process would report the
+# test process's own resident memory as its peak (Linux keeps the high-water mark across exec), so the command
+# is started from this small interpreter instead.
+PEAK_RSS_WRAPPER = """
+import os, subprocess, sys
+child = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL)
+_, status, usage = os.wait4(child.pid, 0)
+print(usage.ru_maxrss)
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
 def test_a_plain_worlddit_process_behaves_like_the_driven_one(outcomes, tiny_encoders, tmp_path):
     _, case, before = outcomes[PLAIN_PROCESS]
     argv = cache_args(case / "data", case / "out", tiny_encoders, *CASES[PLAIN_PROCESS][2])
     worlddit = Path(sys.executable).parent / "worlddit"
-    with open(tmp_path / "stderr", "w+") as err:
-        proc = subprocess.Popen([str(worlddit), *argv], stdout=subprocess.DEVNULL, stderr=err, env=_env(), cwd=case)
-        hung = threading.Timer(300, proc.kill)  # a hanging command fails the test instead of the suite
-        hung.start()
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not the largest of the test run's
-        hung.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        err.seek(0)
-        stderr = err.read()
-    assert_clean_outcome(PLAIN_PROCESS, {"code": proc.returncode, "stderr": stderr}, case, before)
-    assert usage.ru_maxrss / 1024 < 2048, usage.ru_maxrss  # the whole process, imports included
+    result = subprocess.run([sys.executable, "-c", PEAK_RSS_WRAPPER, str(worlddit), *argv], capture_output=True,
+                            text=True, env=_env(), cwd=case, timeout=300)
+    assert_clean_outcome(PLAIN_PROCESS, {"code": result.returncode, "stderr": result.stderr}, case, before)
+    peak_mb = int(result.stdout.split()[-1]) / 1024
+    assert peak_mb < 2048, peak_mb  # the whole process, imports included
 
 
 # ---- fuzzers: the readers in-process, SourceFormatError or a valid result ------------------------------------
