@@ -10,6 +10,7 @@ under the pinned versions; `check` settles the same states in the installed simu
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing
@@ -90,17 +91,15 @@ def settle_many(jobs: list[tuple[str, int, tuple[int, ...]]], workers: int, desc
     """`settle_task` for each (suite, task, init indices), over `workers` processes; task key -> poses."""
     out: dict[str, dict] = {}
     bar = progress(total=len(jobs), desc=desc, unit="task")
-    if workers <= 1 or len(jobs) <= 1:
-        results = map(_settle_job, jobs)
-        for (suite, task, _), poses in results:
+    with contextlib.ExitStack() as stack:
+        mapped = map
+        if workers > 1 and len(jobs) > 1:
+            # spawn: a forked MuJoCo/EGL state is not safe to share, and each task builds its own scene anyway
+            mapped = stack.enter_context(ProcessPoolExecutor(
+                min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"))).map
+        for (suite, task, _), poses in mapped(_settle_job, jobs):
             out[task_key(suite, task)] = poses
             bar.update(1)
-    else:
-        # spawn: a forked MuJoCo/EGL state is not safe to share, and each task builds its own scene anyway
-        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            for (suite, task, _), poses in pool.map(_settle_job, jobs):
-                out[task_key(suite, task)] = poses
-                bar.update(1)
     bar.close()
     return out
 
@@ -119,6 +118,12 @@ class Displacement:
     @property
     def beyond_tolerance(self) -> bool:
         return self.distance_m > POSITION_TOLERANCE_M or self.angle_deg > ANGLE_TOLERANCE_DEG
+
+    def as_dict(self) -> dict:
+        """For JSON: an object missing on one side (an infinite displacement) has None for its distances."""
+        return {"suite": self.suite, "task": self.task, "init_index": self.init_index, "object": self.object,
+                **{k: v if math.isfinite(v) else None
+                   for k, v in (("distance_m", self.distance_m), ("angle_deg", self.angle_deg))}}
 
     def __str__(self) -> str:
         return (f"{self.suite} task {self.task} init state {self.init_index}: {self.object} settles "
@@ -201,16 +206,17 @@ class CheckReport:
         return {"versions": self.versions, "reference_versions": self.reference_versions,
                 "init_states": self.init_indices, "tasks": sorted({f"{d.suite}/{d.task}" for d in self.displacements}),
                 "seconds": round(self.seconds, 1),
-                "drift": [{"suite": d.suite, "task": d.task, "init_index": d.init_index, "object": d.object,
-                           "distance_m": d.distance_m, "angle_deg": d.angle_deg} for d in self.drifts]}
+                "drift": [d.as_dict() for d in self.drifts]}
 
 
-def check(tasks: list[tuple[str, int]], init_states: int = FINGERPRINT_INIT_STATES, workers: int = 1,
+def check(tasks: list[tuple[str, int]], init_states: Optional[int] = None, workers: int = 1,
           fingerprint: Optional[Path] = None) -> CheckReport:
-    """Settle the first `init_states` init states of each (suite, task) and compare with the fingerprint."""
+    """Settle the first `init_states` init states of each (suite, task) (default: all the fingerprint holds)
+    and compare with the fingerprint."""
     path = fingerprint or FINGERPRINT_FILE
     record = load_fingerprint(path)
     stored = int(record.get("protocol", {}).get("init_states", 0))
+    init_states = stored if init_states is None else init_states
     if not 1 <= init_states <= stored:
         raise FingerprintError(f"{path} holds {stored} init states per task, not {init_states}")
     missing = [task_key(s, t) for s, t in tasks if task_key(s, t) not in record["tasks"]]
@@ -279,12 +285,10 @@ def run_check_sim(suites: Optional[list[str]] = None, tasks: Optional[list[int]]
     checked = [(s, t.index) for s in suites for t in list_tasks(s) if tasks is None or t.index in tasks]
     if not checked:
         raise FingerprintError(f"--tasks {tasks}: none of them is a task of {', '.join(suites)}")
-    stored = int(load_fingerprint(fingerprint or FINGERPRINT_FILE).get("protocol", {}).get("init_states", 0))
-    result = check(checked, init_states=init_states or stored, workers=workers, fingerprint=fingerprint)
+    result = check(checked, init_states=init_states, workers=workers, fingerprint=fingerprint)
     if report is not None:
-        atomic_write_json(Path(report), result.as_record() | {"displacements": [
-            {"suite": d.suite, "task": d.task, "init_index": d.init_index, "object": d.object,
-             "distance_m": d.distance_m, "angle_deg": d.angle_deg} for d in result.displacements]})
+        atomic_write_json(Path(report), result.as_record() | {
+            "displacements": [d.as_dict() for d in result.displacements]})
     print(f"installed: {_versions_text(result.versions)}\nreference: {_versions_text(result.reference_versions)}")
     print(f"tolerance: {100 * POSITION_TOLERANCE_M:.0f} cm, {ANGLE_TOLERANCE_DEG:.0f} deg; init states "
           f"0..{len(result.init_indices) - 1} of {len(checked)} tasks\n")
