@@ -461,14 +461,16 @@ def eval_merge(
 
 @app.command("compare")
 def compare_(
-    result_a: Path = typer.Argument(..., help="An eval --out folder (or its summary.json)."),
+    result_a: Path = typer.Argument(..., help="An eval --out folder (or its summary.json), or a lerobot-eval "
+                                    "--output_dir."),
     result_b: Path = typer.Argument(..., help="Another, of the same suite."),
 ) -> None:
     """B against A per task and in all: the difference in points, Fisher's exact test, and whether it is beyond
-    noise."""
-    from evaluation.compare import compare, format_comparison, load_summary
+    noise; episode by episode where both hold their episodes."""
+    from evaluation.compare import compare, format_comparison, load_result
 
-    typer.echo(format_comparison(compare(load_summary(result_a), load_summary(result_b)), str(result_a),
+    (summary_a, outcomes_a), (summary_b, outcomes_b) = load_result(result_a), load_result(result_b)
+    typer.echo(format_comparison(compare(summary_a, summary_b, (outcomes_a, outcomes_b)), str(result_a),
                                  str(result_b)))
 
 

@@ -1,9 +1,11 @@
 """`worlddit compare A B`: two evaluations of one suite side by side, per task and in all, with Fisher's exact
 test of each difference and, in words, whether it is beyond noise.
 
-A result is an eval output folder (its summary.json, also what `eval-merge` and each stage of `select` write)
-or a summary.json itself. Per-task p-values are Holm-adjusted over the tasks both results hold, so that a suite
-of many tasks does not call a difference between identical policies beyond noise by chance.
+A result is an eval output folder (its summary.json, also what `eval-merge` and each stage of `select` write),
+a summary.json itself, or a `lerobot-eval` output folder (evaluation/lerobot_results.py). Per-task p-values are
+Holm-adjusted over the tasks both results hold, so that a suite of many tasks does not call a difference between
+identical policies beyond noise by chance. Where both results hold their episodes (an eval folder's results.jsonl,
+LeRobot's eval_info.json), the episodes both ran are also set side by side, and those whose outcomes differ named.
 """
 
 from __future__ import annotations
@@ -12,25 +14,36 @@ import json
 from pathlib import Path
 
 from common.errors import ConfigError
-from evaluation.results import SUMMARY, format_rate
+from evaluation.lerobot_results import is_lerobot_eval, read_lerobot_eval
+from evaluation.results import RESULTS, SUMMARY, ResultsLog, format_rate
 from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, wilson_interval
 
 
-def load_summary(path: Path) -> dict:
-    """The summary of an eval folder, or a summary.json given directly."""
+Outcomes = dict[tuple[int, int], bool]  # success by (task, init state)
+
+
+def load_result(path: Path) -> tuple[dict, Outcomes | None]:
+    """(summary, its episodes' outcomes or None where the folder does not hold them) of an eval folder, a
+    summary.json given directly, or a lerobot-eval folder."""
     path = Path(path)
+    if is_lerobot_eval(path):
+        return read_lerobot_eval(path)
     file = path / SUMMARY if path.is_dir() else path
     if not file.is_file():
-        raise ConfigError(f"{path}: no {SUMMARY} (give an eval --out folder or its {SUMMARY})")
+        raise ConfigError(f"{path}: no {SUMMARY} (give an eval --out folder or its {SUMMARY}, or a lerobot-eval "
+                          "--output_dir)")
     summary = json.loads(file.read_text())
     if "tasks" not in summary or "suite" not in summary:
         raise ConfigError(f"{file}: not an eval summary (no 'suite' and 'tasks')")
-    return summary
+    log = file.parent / RESULTS
+    outcomes = {(r.task, r.init_index): r.success for r in ResultsLog(log).read() if r.suite == summary["suite"]}
+    return summary, (outcomes if log.is_file() else None)
 
 
-def compare(a: dict, b: dict) -> dict:
+def compare(a: dict, b: dict, outcomes: tuple[Outcomes | None, Outcomes | None] = (None, None)) -> dict:
     """Per-task and overall counts of both summaries (over the tasks both hold), B - A in points with Newcombe's
-    95% interval, and Fisher's exact two-sided p (per task also Holm-adjusted)."""
+    95% interval, and Fisher's exact two-sided p (per task also Holm-adjusted); with both results' outcomes, the
+    episodes both ran and those that differ."""
     if a["suite"] != b["suite"]:
         raise ConfigError(f"the results are of different suites ({a['suite']} and {b['suite']}): nothing to compare")
     rows_a, rows_b = ({row["task"]: row for row in s["tasks"] if row["episodes"]} for s in (a, b))
@@ -43,7 +56,15 @@ def compare(a: dict, b: dict) -> dict:
     pooled = [{k: sum(rows[t][k] for t in shared) for k in ("successes", "episodes")} for rows in (rows_a, rows_b)]
     return {"suite": a["suite"], "tasks": tasks, "overall": _difference(*pooled),
             "only_a": sorted(rows_a.keys() - rows_b.keys()), "only_b": sorted(rows_b.keys() - rows_a.keys()),
-            "caveats": {side: _caveat(s) for side, s in (("A", a), ("B", b)) if _caveat(s)}}
+            "caveats": {side: _caveat(s) for side, s in (("A", a), ("B", b)) if _caveat(s)},
+            "episodes": _episode_agreement(*outcomes) if None not in outcomes else None}
+
+
+def _episode_agreement(a: Outcomes, b: Outcomes) -> dict:
+    shared = sorted(a.keys() & b.keys())
+    return {"shared": len(shared), "agree": sum(a[k] == b[k] for k in shared),
+            "differ": [{"task": t, "init_index": i, "a": a[t, i], "b": b[t, i]}
+                       for t, i in shared if a[t, i] != b[t, i]]}
 
 
 def _caveat(summary: dict) -> str:
@@ -95,4 +116,13 @@ def format_comparison(result: dict, name_a: str, name_b: str) -> str:
         if only:
             lines.append(f"only {side} holds tasks {', '.join(map(str, only))}: left out of the comparison")
     lines += [f"{side}: {caveat}" for side, caveat in result["caveats"].items()]
+    if (episodes := result["episodes"]) is not None:
+        lines.append(f"episode by episode: {episodes['agree']} of the {episodes['shared']} (task, init state) "
+                     "episodes both ran have the same outcome"
+                     + "".join(f"\n  task {d['task']} init state {d['init_index']}: A {_outcome(d['a'])}, "
+                               f"B {_outcome(d['b'])}" for d in episodes["differ"]))
     return "\n".join(lines)
+
+
+def _outcome(success: bool) -> str:
+    return "success" if success else "failure"

@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 
 from cli import app
 from common.errors import ConfigError
-from evaluation.compare import compare, format_comparison, load_summary
-from evaluation.results import EpisodeResult, format_table, plan_episodes, summarize
+from evaluation.compare import compare, format_comparison, load_result
+from evaluation.results import EpisodeResult, ResultsLog, format_table, plan_episodes, summarize
 from evaluation.selection import format_report
 from evaluation.stats import difference_interval, fisher_exact, holm, wilson_interval
 from test_eval_units import TASKS
@@ -119,6 +119,60 @@ def test_compare_cli_reads_eval_folders_and_summary_files(tmp_path):
     assert result.exit_code == 0, result.output
     assert "B - A = +70.0 points" in result.output and "beyond noise: B is better" in result.output
     with pytest.raises(ConfigError, match="no summary.json"):
-        load_summary(tmp_path / "missing")
+        load_result(tmp_path / "missing")
     result = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "nowhere")])
     assert result.exit_code == 1 and "worlddit: error:" in result.output and "no summary.json" in result.output
+
+
+def _lerobot_eval_info(successes_per_task: dict[int, list[bool]], suite: str = "libero_spatial") -> dict:
+    """eval_info.json as lerobot-eval 0.6.1 writes it (lerobot.scripts.lerobot_eval.eval_main)."""
+    def metrics(successes):
+        return {"sum_rewards": [float(s) for s in successes], "max_rewards": [float(s) for s in successes],
+                "successes": successes, "video_paths": [], "predicted_video_paths": []}
+    n = sum(len(s) for s in successes_per_task.values())
+    return {"per_task": [{"task_group": suite, "task_id": t, "metrics": metrics(s)}
+                         for t, s in successes_per_task.items()],
+            "per_group": {suite: {"pc_success": 0.0, "n_episodes": n}}, "overall": {"pc_success": 0.0, "n_episodes": n}}
+
+
+def test_compare_sets_a_lerobot_eval_beside_an_eval_folder_episode_by_episode(tmp_path):
+    ours = {0: [i not in (2, 7) for i in range(10)], 3: [i < 4 for i in range(10)]}
+    theirs = {0: [i not in (2, 5) for i in range(10)], 3: [i < 4 for i in range(10)]}
+    plan = plan_episodes("libero_spatial", TASKS, first_init=0, count=10)
+    results = [_result(e.task, e.init_index, ours[e.task][e.init_index]) for e in plan]
+    (tmp_path / "ours").mkdir()
+    (tmp_path / "ours" / "summary.json").write_text(json.dumps(summarize(plan, results)))
+    log = ResultsLog(tmp_path / "ours" / "results.jsonl")
+    for r in results:
+        log.append(r)
+    (tmp_path / "lerobot").mkdir()
+    (tmp_path / "lerobot" / "eval_info.json").write_text(json.dumps(_lerobot_eval_info(theirs)))
+
+    summary, outcomes = load_result(tmp_path / "lerobot")
+    assert [(row["task"], row["successes"], row["episodes"]) for row in summary["tasks"]] == [(0, 8, 10), (3, 4, 10)]
+    assert summary["tasks"][0]["task_name"].startswith("pick_up_the_black_bowl_between_the_plate_and_the_ramekin")
+    assert outcomes[0, 5] is False and outcomes[0, 7] is True and len(outcomes) == 20
+    result = CliRunner().invoke(app, ["compare", str(tmp_path / "ours"), str(tmp_path / "lerobot")])
+    assert result.exit_code == 0, result.output
+    assert "B - A = +0.0 points" in result.output and "within noise" in result.output
+    assert "episode by episode: 18 of the 20 (task, init state) episodes both ran have the same outcome" \
+        in result.output
+    assert "task 0 init state 5: A success, B failure" in result.output
+    assert "task 0 init state 7: A failure, B success" in result.output
+
+    summary_only = compare(*(load_result(tmp_path / "ours" / "summary.json")[0], summary))
+    assert summary_only["episodes"] is None  # outcomes only where both sides hold them
+
+
+def test_a_lerobot_eval_of_several_suites_or_unknown_tasks_is_refused(tmp_path):
+    info = _lerobot_eval_info({0: [True]})
+    info["per_task"].append({**info["per_task"][0], "task_group": "libero_goal"})
+    (tmp_path / "eval_info.json").write_text(json.dumps(info))
+    with pytest.raises(ConfigError, match="holds 2 suites"):
+        load_result(tmp_path)
+    (tmp_path / "eval_info.json").write_text(json.dumps(_lerobot_eval_info({10: [True]})))
+    with pytest.raises(ConfigError, match="libero_spatial has no task 10"):
+        load_result(tmp_path)
+    (tmp_path / "eval_info.json").write_text(json.dumps({"overall": {}}))
+    with pytest.raises(ConfigError, match="not a lerobot-eval eval_info.json"):
+        load_result(tmp_path / "eval_info.json")

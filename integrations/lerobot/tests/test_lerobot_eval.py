@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from evaluation.agent import Agent
+from evaluation.compare import load_result
 from evaluation.lerobot_libero import write_libero_config
 from evaluation.results import Episode
 from model.io import load_policy
@@ -87,3 +88,6 @@ def test_one_episode_of_lerobot_eval_executes_the_native_actions(exported, check
     assert executed.shape == want.shape == (STEPS, 7)
     assert np.abs(executed - want).max() <= TOLERANCE
     assert np.abs(np.diff(want[:, :6], axis=0)).max() > 1e-3  # not a constant action
+    summary, outcomes = load_result(tmp_path / "eval")  # what `worlddit compare` reads of LeRobot's own file
+    assert (summary["suite"], summary["episodes"], summary["tasks"][0]["task_name"]) == (SUITE, 1, task.name)
+    assert outcomes == {(0, 0): bool(result["metrics"]["successes"][0])}
