@@ -10,7 +10,8 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-language demo-language-probe bench gpu-check
+.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-robustness demo-lerobot demo-language \
+        demo-language-probe bench gpu-check
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -130,6 +131,33 @@ demo:
 	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
 	$(DEMO_EVAL) --first-init 0 --episodes-per-task $(DEMO_SEEN) --out $(DEMO)/eval_seen
 	@echo "videos: $(DEMO)/eval_heldout/videos/"
+
+# After `make demo`: its policy on the LIBERO-PRO perturbations of its own task (changed words, swapped positions,
+# another bowl, a distractor on the table), the same held-out init states of each, one folder per perturbation.
+DEMO_PERTURBATIONS ?= lan swap object with_mug with_yellow_book
+demo-robustness:
+	for p in $(DEMO_PERTURBATIONS); do $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE)_$$p \
+	    --tasks $(DEMO_TASK) --num-envs $(DEMO_EVAL_ENVS) --first-init $(DEMO_HELDOUT_FIRST) \
+	    --episodes-per-task $(DEMO_HELDOUT) --resume --out $(DEMO)/robust_$$p || exit 1; done
+
+# After `make demo`: its policy judged by a second evaluator, LeRobot's `lerobot-eval` through the plugin
+# (docs/LEROBOT.md; LEROBOT_VENV from integrations/lerobot/install.sh), on the same init states 0..N-1 with the
+# matched protocol and the same seed as `worlddit eval`, then the two compared episode by episode.
+LEROBOT_VENV       ?= $(HOME)/lerobot-venv
+DEMO_CROSS_EPISODES ?= 10
+demo-lerobot:
+	$(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) --seed 0 \
+	    --num-envs $(DEMO_EVAL_ENVS) --first-init 0 --episodes-per-task $(DEMO_CROSS_EPISODES) --resume \
+	    --out $(DEMO)/cross_worlddit
+	test -d $(DEMO)/exported || $(WORLDDIT) export-lerobot $(DEMO)/run --out $(DEMO)/exported
+	test -d $(DEMO)/libero_config || $(WORLDDIT) lerobot-libero-config $(DEMO)/libero_config --suites $(DEMO_SUITE)
+	test -f $(DEMO)/cross_lerobot/eval_info.json || LIBERO_CONFIG_PATH=$(DEMO)/libero_config \
+	    $(LEROBOT_VENV)/bin/lerobot-eval --policy.path=$(DEMO)/exported --policy.suite=$(DEMO_SUITE) --policy.seed=0 \
+	    --env.type=libero --env.task=$(DEMO_SUITE) '--env.task_ids=[$(DEMO_TASK)]' \
+	    --env.observation_height=128 --env.observation_width=128 --env.episode_length=$$($(PYTHON) -c \
+	    "from simulator.tasks import suite_info; print(suite_info('$(DEMO_SUITE)').max_steps)") \
+	    --eval.n_episodes=$(DEMO_CROSS_EPISODES) --eval.batch_size=1 --seed=0 --output_dir=$(DEMO)/cross_lerobot
+	$(WORLDDIT) compare $(DEMO)/cross_worlddit $(DEMO)/cross_lerobot
 
 # ---- the language demo: one policy, three goals in one scene, chosen by the words alone ------------------------
 # libero_goal's ten tasks share one scene; tasks 1, 4 and 8 move the same bowl to the stove, the cabinet top and the
