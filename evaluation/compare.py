@@ -16,7 +16,7 @@ from pathlib import Path
 from common.errors import ConfigError
 from evaluation.lerobot_results import is_lerobot_eval, read_lerobot_eval
 from evaluation.results import RESULTS, SUMMARY, ResultsLog, format_rate
-from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, wilson_interval
+from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, mcnemar_exact, wilson_interval
 
 
 Outcomes = dict[tuple[int, int], bool]  # success by (task, init state)
@@ -62,9 +62,11 @@ def compare(a: dict, b: dict, outcomes: tuple[Outcomes | None, Outcomes | None] 
 
 def _episode_agreement(a: Outcomes, b: Outcomes) -> dict:
     shared = sorted(a.keys() & b.keys())
-    return {"shared": len(shared), "agree": sum(a[k] == b[k] for k in shared),
-            "differ": [{"task": t, "init_index": i, "a": a[t, i], "b": b[t, i]}
-                       for t, i in shared if a[t, i] != b[t, i]]}
+    differ = [{"task": t, "init_index": i, "a": a[t, i], "b": b[t, i]} for t, i in shared if a[t, i] != b[t, i]]
+    only_a = sum(d["a"] for d in differ)  # successes of A alone; the rest of `differ` are B's alone
+    only_b = len(differ) - only_a
+    return {"shared": len(shared), "agree": len(shared) - len(differ), "differ": differ, "only_a": only_a,
+            "only_b": only_b, "mcnemar_p": mcnemar_exact(only_a, only_b)}
 
 
 def _caveat(summary: dict) -> str:
@@ -118,7 +120,9 @@ def format_comparison(result: dict, name_a: str, name_b: str) -> str:
     lines += [f"{side}: {caveat}" for side, caveat in result["caveats"].items()]
     if (episodes := result["episodes"]) is not None:
         lines.append(f"episode by episode: {episodes['agree']} of the {episodes['shared']} (task, init state) "
-                     "episodes both ran have the same outcome"
+                     f"episodes both ran have the same outcome; paired (McNemar exact, {episodes['only_a']} "
+                     f"won by A alone, {episodes['only_b']} by B alone): "
+                     f"{verdict(episodes['only_b'] - episodes['only_a'], episodes['mcnemar_p'])}"
                      + "".join(f"\n  task {d['task']} init state {d['init_index']}: A {_outcome(d['a'])}, "
                                f"B {_outcome(d['b'])}" for d in episodes["differ"]))
     return "\n".join(lines)

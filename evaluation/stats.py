@@ -1,5 +1,6 @@
 """How far a success rate measured on n episodes can be trusted: the Wilson score interval of a rate, Newcombe's
-interval of a difference of two rates, Fisher's exact test of two rates, and Holm's correction over many tests.
+interval of a difference of two rates, Fisher's exact test of two rates, McNemar's exact test of two evaluations
+of the same episodes, and Holm's correction over many tests.
 
 Pure Python (exact integer arithmetic for Fisher's test), so the evaluator needs no statistics package.
 """
@@ -50,6 +51,18 @@ def fisher_exact(successes_a: int, n_a: int, successes_b: int, n_b: int) -> floa
     observed = weight(successes_a)
     support = range(max(0, successes - n_b), min(n_a, successes) + 1)
     return min(1.0, sum(w for w in map(weight, support) if w <= observed) / math.comb(total, successes))
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided p-value of McNemar's exact test for paired outcomes: of the episodes both evaluations ran, `only_a`
+    succeeded in A alone and `only_b` in B alone. Episodes with the same outcome carry no evidence of a difference;
+    under none, each discordant one is A's or B's with probability 1/2, so the count is binomial(n, 1/2). Where the
+    two ran the same init states this is stronger than Fisher's test, which treats them as independent samples."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"negative discordant counts: {only_a}, {only_b}")
+    n = only_a + only_b
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1))
+    return min(1.0, 2 * tail / 2 ** n)
 
 
 def holm(pvalues: list[float]) -> list[float]:

@@ -13,7 +13,7 @@ from common.errors import ConfigError
 from evaluation.compare import compare, format_comparison, load_result
 from evaluation.results import EpisodeResult, ResultsLog, format_table, plan_episodes, summarize
 from evaluation.selection import format_report
-from evaluation.stats import difference_interval, fisher_exact, holm, wilson_interval
+from evaluation.stats import difference_interval, fisher_exact, holm, mcnemar_exact, wilson_interval
 from test_eval_units import TASKS
 
 
@@ -37,6 +37,15 @@ def test_fisher_exact_known_values():
     assert fisher_exact(450, 500, 420, 500) == pytest.approx(0.006227, rel=1e-3)  # large counts stay exact
     with pytest.raises(ValueError, match="outside"):
         fisher_exact(11, 10, 0, 10)
+
+
+def test_mcnemar_exact_known_values():
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(1, 1) == 1.0  # no discordant evidence either way
+    assert mcnemar_exact(0, 6) == pytest.approx(2 / 64) and mcnemar_exact(6, 0) == mcnemar_exact(0, 6)
+    assert mcnemar_exact(2, 10) == pytest.approx(0.03857, abs=1e-5)  # 2 * P(Binomial(12, 1/2) <= 2) = 158 / 4096
+    assert mcnemar_exact(0, 5) == pytest.approx(0.0625) and mcnemar_exact(0, 5) > 0.05  # five of five: not enough
+    with pytest.raises(ValueError, match="negative"):
+        mcnemar_exact(-1, 3)
 
 
 def test_newcombe_difference_interval_and_holm():
@@ -155,8 +164,8 @@ def test_compare_sets_a_lerobot_eval_beside_an_eval_folder_episode_by_episode(tm
     result = CliRunner().invoke(app, ["compare", str(tmp_path / "ours"), str(tmp_path / "lerobot")])
     assert result.exit_code == 0, result.output
     assert "B - A = +0.0 points" in result.output and "within noise" in result.output
-    assert "episode by episode: 18 of the 20 (task, init state) episodes both ran have the same outcome" \
-        in result.output
+    assert ("episode by episode: 18 of the 20 (task, init state) episodes both ran have the same outcome; paired "
+            "(McNemar exact, 1 won by A alone, 1 by B alone): within noise (p = 1 >= 0.05)") in result.output
     assert "task 0 init state 5: A success, B failure" in result.output
     assert "task 0 init state 7: A failure, B success" in result.output
 
