@@ -272,3 +272,28 @@ def test_dtype_auto_depends_on_the_device_type_alone(monkeypatch):
     assert resolve_dtype("auto", torch.device("cpu")) == torch.float32
     assert resolve_dtype("auto", torch.device("cuda", 0)) == torch.bfloat16
     assert resolve_dtype("float16", torch.device("cpu")) == torch.float16
+
+
+MAKE_TARGETS = ("cache", "inspect", "train", "pretrain", "finetune", "eval", "params", "demo", "demo-robustness",
+                "demo-lerobot", "demo-language", "demo-language-probe")
+
+
+def test_every_worlddit_line_of_the_makefile_names_a_command_and_options_the_cli_has():
+    """`make -n` of the targets a user types (sub-makes included): each `worlddit` invocation's subcommand and
+    every `--option` on it exist, so a renamed command or option cannot leave a target broken until it is run."""
+    import re
+    import subprocess
+
+    import typer
+
+    commands = typer.main.get_command(cli.app).commands
+    text = subprocess.run(["make", "-n", "--no-print-directory", *MAKE_TARGETS], cwd=Path(cli.__file__).parent,
+                          capture_output=True, text=True, check=True).stdout.replace("\\\n", " ")
+    calls = re.findall(r"\bworlddit ([a-z][a-z-]*)([^;&|\n]*)", text)
+    assert {name for name, _ in calls} >= {"cache", "train", "eval", "demo-data", "pretrain-encoder", "compare",
+                                           "export-lerobot", "lerobot-libero-config"}, calls
+    for name, rest in calls:
+        assert name in commands, f"make runs `worlddit {name}`, which the CLI does not have"
+        known = {opt for param in commands[name].params for opt in (*param.opts, *param.secondary_opts)}
+        for option in re.findall(r"(?<![\w-])--[a-z][a-z-]*", rest):
+            assert option in known, f"make runs `worlddit {name} ... {option}`, an option it does not have"
