@@ -166,8 +166,12 @@ demo-lerobot:
 # measures on that policy what the instruction does (docs/DEMO_RESULTS.md): every task's held-out init states with
 # each other task's instruction, with the text tokens zeroed and with an unrelated instruction, each episode
 # scored by all three tasks' goals (language_summary.json in each probe folder). Every step resumes.
+# LANGUAGE_CLEAN=0 (`make demo DEMO_CLEAN=0`): the noise-injected recording only, the MAE on clean expert frames;
+# it halves the recording, the chain's longest part (the single-task demo's two variants score alike:
+# docs/DEMO_RESULTS.md); LANGUAGE_CLEAN=1 records the clean set too.
 LANGUAGE_DEMO      ?= demo_language_out
 LANGUAGE_TASKS     ?= 1,4,8
+LANGUAGE_CLEAN     ?= 0
 LANGUAGE_UNRELATED ?= pick up the alphabet soup and place it in the basket
 comma := ,
 LANGUAGE_EVAL      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --suite libero_goal \
@@ -177,9 +181,9 @@ LANGUAGE_EVAL      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --su
 demo-language:
 	@gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
-	      "$$(( 240 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 80 / $(DEMO_CORES) )) minutes (about 210 on 2 CPU cores;" \
-	      "demo-language-probe about 220 / cores more)"
-	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS)
+	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 160) / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 80 / $(DEMO_CORES) )) minutes" \
+	      "(about $$(( $(LANGUAGE_CLEAN) ? 210 : 170 )) on 2 CPU cores; demo-language-probe about 220 / cores more)"
+	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN)
 
 demo-language-probe:
 	for b in $(subst $(comma), ,$(LANGUAGE_TASKS)); do \
