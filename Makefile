@@ -85,8 +85,9 @@ DEMO_TRAIN_FLAGS ?=
 # DEMO_OBJECTIVE=action-only: the world objective's ablation (the RGB loss weighted 0; `worlddit train --objective`),
 # in its own DEMO folder, e.g. `make demo DEMO=demo_action_only DEMO_OBJECTIVE=action-only DEMO_SEED=1`.
 DEMO_OBJECTIVE  ?=
-# Recording workers and evaluation environments: one per core of this machine (training uses the GPU if any).
-DEMO_CORES      := $(shell nproc 2>/dev/null || echo 2)
+# Recording workers and evaluation environments: one per core of this machine (training uses the GPU if any);
+# GNU nproc would count OMP_NUM_THREADS instead, which users set to 1 for other reasons.
+DEMO_CORES      := $(shell env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo 2)
 DEMO_WORKERS    ?= $(DEMO_CORES)
 DEMO_EVAL_ENVS  ?= $(DEMO_CORES)
 DEMO_SEEN       ?= 5
