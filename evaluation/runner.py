@@ -290,6 +290,9 @@ def _settings(config: EvalConfig) -> dict:
     settings["image_weights"] = config.image_weights and str(config.image_weights)
     settings["episodes_per_task"] = episodes
     settings["max_steps"] = config.max_steps or suite.max_steps
+    # On the CPU the policy's last bits follow torch's intra-op thread count, and closed loop those bits can flip
+    # an episode's outcome: recorded, so that two runs' episodes are known comparable (docs/DESIGN.md).
+    settings["torch_threads"] = torch.get_num_threads()
     return settings
 
 
