@@ -155,8 +155,9 @@ demo-lerobot:
 	test -f $(DEMO)/cross_lerobot/eval_info.json || LIBERO_CONFIG_PATH=$(DEMO)/libero_config \
 	    $(LEROBOT_VENV)/bin/lerobot-eval --policy.path=$(DEMO)/exported --policy.suite=$(DEMO_SUITE) --policy.seed=0 \
 	    --env.type=libero --env.task=$(DEMO_SUITE) '--env.task_ids=[$(DEMO_TASK)]' \
-	    --env.observation_height=128 --env.observation_width=128 --env.episode_length=$$($(PYTHON) -c \
-	    "from simulator.tasks import suite_info; print(suite_info('$(DEMO_SUITE)').max_steps)") \
+	    $$($(PYTHON) -c "from simulator.protocol import CAMERA_SIZE as c; from simulator.tasks import suite_info; \
+	    print(f'--env.observation_height={c} --env.observation_width={c} \
+	    --env.episode_length={suite_info(\"$(DEMO_SUITE)\").max_steps}')") \
 	    --eval.n_episodes=$(DEMO_CROSS_EPISODES) --eval.batch_size=1 --seed=0 --output_dir=$(DEMO)/cross_lerobot
 	$(WORLDDIT) compare $(DEMO)/cross_worlddit $(DEMO)/cross_lerobot
 
