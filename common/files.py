@@ -13,8 +13,9 @@ import os
 from pathlib import Path
 from typing import Callable
 
-from common.errors import UserError
+from common.errors import ConfigError, UserError
 
+JSON_MAX_BYTES = 64 << 20  # a record or result file; larger is no file of this project's or LeRobot's results
 _EXCLUSIVE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
 
 
@@ -111,3 +112,21 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):  # hashlib.file_digest needs Python 3.11
             digest.update(block)
     return "sha256:" + digest.hexdigest()
+
+
+def read_json_object(path: Path, error: type[Exception] = ConfigError, max_bytes: int = JSON_MAX_BYTES) -> dict:
+    """A JSON object from a file a user handed over, its size checked before it is read; anything else is refused
+    with `error` in one line naming the file."""
+    try:
+        size = Path(path).stat().st_size
+    except OSError as e:
+        raise error(f"{path}: not readable ({e.strerror})") from None
+    if size > max_bytes:
+        raise error(f"{path}: {size} bytes, more than the {max_bytes} a JSON record may have")
+    try:
+        data = json.loads(Path(path).read_bytes())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise error(f"{path}: not readable as JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: a JSON {type(data).__name__}, expected an object")
+    return data

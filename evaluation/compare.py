@@ -10,10 +10,10 @@ LeRobot's eval_info.json), the episodes both ran are also set side by side, and 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from common.errors import ConfigError
+from common.files import read_json_object
 from evaluation.lerobot_results import is_lerobot_eval, read_lerobot_eval
 from evaluation.results import RESULTS, SUMMARY, ResultsLog, format_rate
 from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, mcnemar_exact, wilson_interval
@@ -32,12 +32,13 @@ def load_result(path: Path) -> tuple[dict, Outcomes | None]:
     if not file.is_file():
         raise ConfigError(f"{path}: no {SUMMARY} (give an eval --out folder or its {SUMMARY}, or a lerobot-eval "
                           "--output_dir)")
-    summary = json.loads(file.read_text())
+    summary = read_json_object(file)
     if "tasks" not in summary or "suite" not in summary:
         raise ConfigError(f"{file}: not an eval summary (no 'suite' and 'tasks')")
     log = file.parent / RESULTS
-    outcomes = {(r.task, r.init_index): r.success for r in ResultsLog(log).read() if r.suite == summary["suite"]}
-    return summary, (outcomes if log.is_file() else None)
+    if not log.is_file():
+        return summary, None
+    return summary, {(r.task, r.init_index): r.success for r in ResultsLog(log).read() if r.suite == summary["suite"]}
 
 
 def compare(a: dict, b: dict, outcomes: tuple[Outcomes | None, Outcomes | None] = (None, None)) -> dict:

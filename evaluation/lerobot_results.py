@@ -8,10 +8,10 @@ and each batch's rollouts are listed environment by environment (lerobot.envs.li
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from common.errors import ConfigError
+from common.files import read_json_object
 from evaluation.results import EpisodeResult, plan_episodes, summarize
 
 LEROBOT_INFO = "eval_info.json"
@@ -29,11 +29,11 @@ def read_lerobot_eval(path: Path) -> tuple[dict, dict[tuple[int, int], bool]]:
 
     path = Path(path)
     file = path / LEROBOT_INFO if path.is_dir() else path
+    info = read_json_object(file)
     try:
-        per_task = json.loads(file.read_text())["per_task"]
         runs = [(row["task_group"], int(row["task_id"]), [bool(s) for s in row["metrics"]["successes"]])
-                for row in per_task]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+                for row in info["per_task"]]
+    except (ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"{file}: not a lerobot-eval eval_info.json with per-task successes ({e})") from None
     suites = sorted({suite for suite, _, _ in runs})
     if len(suites) != 1:

@@ -185,3 +185,17 @@ def test_a_lerobot_eval_of_several_suites_or_unknown_tasks_is_refused(tmp_path):
     (tmp_path / "eval_info.json").write_text(json.dumps({"overall": {}}))
     with pytest.raises(ConfigError, match="not a lerobot-eval eval_info.json"):
         load_result(tmp_path / "eval_info.json")
+
+
+def test_result_files_that_are_no_json_object_or_too_large_are_refused_in_one_line(tmp_path):
+    from common.files import read_json_object
+
+    (tmp_path / "summary.json").write_text("[1, 2]")
+    with pytest.raises(ConfigError, match="a JSON list, expected an object"):
+        load_result(tmp_path)
+    (tmp_path / "summary.json").write_text("{not json")
+    result = CliRunner().invoke(app, ["compare", str(tmp_path), str(tmp_path)])
+    assert result.exit_code == 1 and "not readable as JSON" in result.output and "Traceback" not in result.output
+    (tmp_path / "summary.json").write_text(json.dumps({"suite": "x" * 100}))
+    with pytest.raises(ConfigError, match="more than the 64 a JSON record"):
+        read_json_object(tmp_path / "summary.json", max_bytes=64)
