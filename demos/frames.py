@@ -56,7 +56,7 @@ def _render_init_states(cfg: DemoFramesConfig, task_index: int, init_indices: li
             offset, tries, run = find_plan(probe_env, init_index, steps_after_success=cfg.steps_after_success,
                                            state_stride=cfg.stride)
             t1 = time.perf_counter()
-            frames = [frames_from_obs(renderer.observe(state)) for state in (run.sim_states if run else [])]
+            frames = [frames_from_obs(renderer.observe(state, init_index)) for state in (run.sim_states if run else [])]
             arrays = {"agentview_rgb": [f["primary"] for f in frames], "eye_in_hand_rgb": [f["wrist"] for f in frames]}
             arrays = {key: np.stack(v) if v else np.zeros((0, CAMERA_SIZE, CAMERA_SIZE, 3), np.uint8)
                       for key, v in arrays.items()}

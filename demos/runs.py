@@ -13,7 +13,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.files import atomic_write
-from simulator.protocol import INIT_STATES_PER_TASK
+from simulator.protocol import ENV_SEEDS, INIT_STATES_PER_TASK
 
 EPISODES_DIR = ".episodes"  # finished episodes of a run in progress; rerunning the command resumes from them
 
@@ -42,7 +42,8 @@ def load_episode_file(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 def claim_episode_dir(out: Path, settings: dict) -> None:
     """Mark `out`'s episode directory as holding a run with `settings`; one left by an interrupted run with
-    other settings is an error, so a resumed run never mixes two settings."""
+    other settings (the reset protocol's seeds among them) is an error, so a resumed run never mixes two."""
+    settings = {**settings, "env_seeds": ENV_SEEDS}
     settings_file = Path(out) / EPISODES_DIR / "settings.json"
     if settings_file.is_file() and json.loads(settings_file.read_text()) != settings:
         raise ConfigError(f"{out} holds episodes of an interrupted run with other settings "
@@ -52,8 +53,9 @@ def claim_episode_dir(out: Path, settings: dict) -> None:
 
 
 def config_record(cfg) -> dict:
-    """A run's config as its summary stores it (JSON types)."""
-    return json.loads(json.dumps(asdict(cfg), default=str))
+    """A run's config as its summary stores it (JSON types), with the reset protocol's seed rule: a recording
+    under another rule holds other fixture layouts."""
+    return json.loads(json.dumps({**asdict(cfg), "env_seeds": ENV_SEEDS}, default=str))
 
 
 def finished_run(summary_file: Path, cfg, tool: str) -> dict | None:

@@ -28,11 +28,12 @@ from evaluation.results import (RESULTS, SETTINGS, SUMMARY, Episode, EpisodeResu
                                 plan_episodes, shard, summarize)
 from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
 from model.io import WEIGHTS, load_policy, read_config
-from simulator.protocol import ENSEMBLE_K
+from simulator.protocol import ENSEMBLE_K, ENV_SEEDS
 
 # Settings that change what an episode's result means, or which episodes a folder holds: a resumed run must use
 # the same ones, and so must the shards `eval-merge` joins (with the plan's own settings, PLAN_KEYS).
-RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k", "seed", "shard_index", "shard_count", "probe")
+RESUME_KEYS = ("weights_sha256", "suite", "max_steps", "ensemble_k", "seed", "env_seeds", "shard_index", "shard_count",
+               "probe")
 PLAN_KEYS = ("tasks", "first_init", "episodes_per_task")
 
 
@@ -290,6 +291,7 @@ def _settings(config: EvalConfig) -> dict:
     settings["image_weights"] = config.image_weights and str(config.image_weights)
     settings["episodes_per_task"] = episodes
     settings["max_steps"] = config.max_steps or suite.max_steps
+    settings["env_seeds"] = ENV_SEEDS  # the fixtures' layout of each episode (simulator.protocol.env_seed)
     # On the CPU the policy's last bits follow torch's intra-op thread count, and closed loop those bits can flip
     # an episode's outcome: recorded, so that two runs' episodes are known comparable (docs/DESIGN.md).
     settings["torch_threads"] = torch.get_num_threads()

@@ -26,7 +26,7 @@ import numpy as np
 from common.errors import UserError
 from common.files import atomic_write_json
 from common.progress import progress
-from simulator.protocol import ENV_SEED, SETTLE_STEPS, SUITES
+from simulator.protocol import ENV_SEEDS, SETTLE_STEPS, SUITES
 
 FINGERPRINT_FILE = Path(__file__).with_name("sim_fingerprint.json")
 FINGERPRINT_FORMAT = 1
@@ -162,7 +162,16 @@ def load_fingerprint(path: Path = FINGERPRINT_FILE) -> dict:
     if not isinstance(record, dict) or record.get("format") != FINGERPRINT_FORMAT or not isinstance(
             record.get("tasks"), dict):
         raise FingerprintError(f"{path}: not a simulator fingerprint of format {FINGERPRINT_FORMAT}")
+    protocol = {k: v for k, v in record.get("protocol", {}).items() if k != "init_states"}
+    if protocol != _protocol():
+        raise FingerprintError(f"{path}: recorded under another reset protocol ({protocol}; this one: {_protocol()}): "
+                               f"record it again (`worlddit check-sim --record`)")
     return record
+
+
+def _protocol() -> dict:
+    """What of the reset protocol the settled poses depend on besides the simulator."""
+    return {"env_seeds": ENV_SEEDS, "settle_steps": SETTLE_STEPS}
 
 
 def record_fingerprint(path: Path, workers: int, suites: Iterable[str] = SUITES) -> dict:
@@ -174,7 +183,7 @@ def record_fingerprint(path: Path, workers: int, suites: Iterable[str] = SUITES)
     jobs = [(s, t.index, inits) for s in suites for t in list_tasks(s)]
     tasks = settle_many(jobs, workers, "recording the fingerprint")
     record = {"format": FINGERPRINT_FORMAT, "versions": simulator_versions(),
-              "protocol": {"env_seed": ENV_SEED, "settle_steps": SETTLE_STEPS, "init_states": len(inits)},
+              "protocol": {**_protocol(), "init_states": len(inits)},
               "tasks": dict(sorted(tasks.items()))}
     atomic_write_json(Path(path), record)
     return record

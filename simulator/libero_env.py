@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from common.errors import UserError
 
 from simulator.protocol import (
-    CAMERA_SIZE, CAMERAS, CONTROLLER, ENV_SEED, IMAGE_CONVENTION, SETTLE_ACTION, SETTLE_STEPS,
+    CAMERA_SIZE, CAMERAS, CONTROLLER, IMAGE_CONVENTION, SETTLE_ACTION, SETTLE_STEPS, env_seed,
 )
 from simulator.tasks import TaskInfo, init_states, suite_info, task_info
 
@@ -59,7 +61,7 @@ class LiberoEnv:
         self.render = render
         self.env_kwargs = env_kwargs(self.task, camera_size, render)
         self._env = ControlEnv(**self.env_kwargs)
-        self._was_reset = False
+        self._scene_of: Optional[int] = None  # the init state whose layout the scene stands in; None before a reset
 
     @property
     def max_steps(self) -> int:
@@ -78,20 +80,28 @@ class LiberoEnv:
         return self._env.env
 
     def reset(self, init_index: int) -> dict:
-        """Seed, rebuild, load init state `init_index`, settle; returns the observation the policy sees first."""
-        self._env.seed(ENV_SEED)
+        """Seed (`env_seed`), rebuild, load init state `init_index`, settle; returns the observation the policy
+        sees first."""
+        self._env.seed(env_seed(init_index))
         self._env.reset()
-        self._was_reset = True
+        self._scene_of = init_index
         return self._settle(init_index)
 
     def resettle(self, init_index: int) -> dict:
-        """`reset(init_index)` without rebuilding the scene: MuJoCo's data cleared (its solver warm start
-        included), the init state loaded and settled. Only the physics is the protocol's (the same poses as
-        `reset` to rounding); the scene rebuild and the placement sampling that `reset` overwrites are skipped,
-        so settling many init states of one task costs little more than their physics (`simulator.fingerprint`)."""
-        if not self._was_reset:
+        """`reset(init_index)` without rebuilding the scene: robosuite's soft reset (MuJoCo's data cleared, its
+        solver warm start included; the fixtures placed anew from the same seed), the init state loaded and
+        settled: the objects settle as after `reset` (to rounding) at a sixth of its cost, for settling many init
+        states of one task (`simulator.fingerprint`). The robot's controller is not rebuilt, so its joints settle
+        a little apart: not for episodes."""
+        if self._scene_of is None:
             return self.reset(init_index)
-        self.raw.sim.reset()
+        self._env.seed(env_seed(init_index))
+        self.raw.hard_reset = False
+        try:
+            self._env.reset()
+        finally:
+            self.raw.hard_reset = True
+        self._scene_of = init_index
         return self._settle(init_index)
 
     def _settle(self, init_index: int) -> dict:
@@ -106,12 +116,13 @@ class LiberoEnv:
         """One control step; `done` is True when the task's goal holds (LIBERO's success)."""
         return self._env.step(np.asarray(action, dtype=np.float64))
 
-    def observe(self, sim_state: np.ndarray) -> dict:
-        """The observation of MuJoCo state `sim_state` (another env's `sim_state()` of the same task), without
-        stepping: frames of a non-rendering rollout are rendered here from its states. An env never reset is
-        reset first: before its first reset a LIBERO scene does not render a state as a reset one does."""
-        if not self._was_reset:
-            self.reset(0)
+    def observe(self, sim_state: np.ndarray, init_index: int) -> dict:
+        """The observation of MuJoCo state `sim_state` of an episode from init state `init_index` (another env's
+        `sim_state()` of the same task), without stepping: frames of a non-rendering rollout are rendered here
+        from its states. The state does not hold the fixtures, so the scene is first reset into that init state's
+        layout unless it stands in it (a LIBERO scene never reset does not render a state as a reset one does)."""
+        if self._scene_of != init_index:
+            self.reset(init_index)
         return self._env.regenerate_obs_from_state(sim_state)
 
     def sim_state(self) -> np.ndarray:

@@ -17,7 +17,20 @@ MAX_POLICY_STEPS = {
 SUITES = tuple(MAX_POLICY_STEPS)
 
 INIT_STATES_PER_TASK = 50  # one evaluation episode per init state
-ENV_SEED = 0  # env.seed() before every reset
+
+
+def env_seed(init_index: int) -> int:
+    """The env.seed() before the reset of init state `init_index`. A LIBERO init state holds the movable objects
+    and the robot, not the fixtures (cabinet, stove, rack: bodies placed in the model), which every reset samples
+    anew from numpy's global RNG, up to 2 cm and a few degrees apart: the seed decides where they stand, and a
+    recorded demonstration and its evaluation stand in one layout only if they share it. One seed per init state
+    gives every episode a layout of its own, as the field's seed-once-per-task scripts do, and the same one in
+    whichever environment, order or resumed run it is played; it is LeRobot's rule (episode k seeded `--seed` + k,
+    so `lerobot-eval --seed=0` plays init state k in this layout)."""
+    return init_index
+
+
+ENV_SEEDS = "init index"  # env_seed's rule, as results and recordings name it: runs under another rule never mix
 
 # Before the policy acts, the scene settles (objects drop onto the table) with the gripper held open.
 SETTLE_STEPS = 10

@@ -129,7 +129,7 @@ def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_fram
     with LiberoEnv("libero_spatial", 0, render=False) as probe, LiberoEnv("libero_spatial", 0) as renderer:
         run = rollout(probe, 3, GraspPlan(), noise=0.3, seed=action_noise_seed(0, 0, 3), max_steps=4, state_stride=3)
         assert len(run.sim_states) == 2  # before steps 0 and 3
-        first, fourth = (frames_from_obs(renderer.observe(state)) for state in run.sim_states)
+        first, fourth = (frames_from_obs(renderer.observe(state, 3)) for state in run.sim_states)
     assert diff(first["primary"], demo.agentview_rgb[0]) < 0.05  # at rest after settling: nearly equal
     for view, key in (("primary", "agentview_rgb"), ("wrist", "eye_in_hand_rgb")):
         recorded_frames = getattr(demo, key)

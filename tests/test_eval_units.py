@@ -135,7 +135,7 @@ def test_summary_counts_errors_as_failures_and_averages_tasks():
 def test_out_dir_guard(tmp_path):
     log = ResultsLog(tmp_path / "results.jsonl")
     settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01, "seed": 0,
-                "shard_index": 0, "shard_count": 1, "probe": None}
+                "env_seeds": "init index", "shard_index": 0, "shard_count": 1, "probe": None}
     _check_out_dir(tmp_path, log, settings, resume=False)  # empty: fine
     log.append(_result(0, 0, True))
     with pytest.raises(ConfigError, match="--resume"):
@@ -144,6 +144,10 @@ def test_out_dir_guard(tmp_path):
     _check_out_dir(tmp_path, log, settings, resume=True)
     with pytest.raises(ConfigError, match="max_steps: recorded 220, now 6"):
         _check_out_dir(tmp_path, log, {**settings, "max_steps": 6}, resume=True)
+    older = {k: v for k, v in settings.items() if k != "env_seeds"}  # a folder of the rule "every reset seeded 0"
+    (tmp_path / "eval_config.json").write_text(json.dumps(older))
+    with pytest.raises(ConfigError, match="env_seeds: recorded None, now 'init index'"):
+        _check_out_dir(tmp_path, log, settings, resume=True)
 
 
 # ---- agent: encode once, rolling history, batched replanning, ensembling ----------------------------------

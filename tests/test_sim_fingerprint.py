@@ -123,6 +123,11 @@ def test_unreadable_fingerprint_is_one_line(tmp_path):
         fp.check([fp.CANARY], init_states=1, fingerprint=bad)
     with pytest.raises(fp.FingerprintError, match="no reference for libero_goal_lan/1"):
         fp.check([("libero_goal_lan", 1)], init_states=1)
+    older = fp.load_fingerprint()
+    older["protocol"]["env_seeds"] = 0  # recorded when every reset was seeded 0: other fixture layouts
+    bad.write_text(json.dumps(older))
+    with pytest.raises(fp.FingerprintError, match="another reset protocol"):
+        fp.check([fp.CANARY], init_states=1, fingerprint=bad)
 
 
 @pytest.mark.sim

@@ -89,6 +89,32 @@ def test_reset_is_deterministic_after_other_steps(env, first_obs):
         np.testing.assert_array_equal(state_from_obs(again)[key], value)
 
 
+def _fixture_layout(env) -> np.ndarray:
+    """Every fixture's body position and quaternion: what LIBERO's init states do not hold."""
+    model = env.raw.sim.model
+    ids = [model.body_name2id(fixture.root_body) for fixture in env.raw.fixtures_dict.values()]
+    return np.concatenate([np.r_[model.body_pos[i], model.body_quat[i]] for i in ids])
+
+
+@pytest.mark.sim
+def test_each_init_state_has_its_own_fixture_layout_whatever_ran_before():
+    """The fixtures are placed from env_seed(init index) at every reset: init state 1 stands in one layout after
+    init state 0 or after itself, its neighbour in another; resettle (for the fingerprint) gives its objects the
+    poses that reset gives them."""
+    with LiberoEnv("libero_spatial", 0, render=False) as env:
+        env.reset(1)
+        layout_1, objects_1 = _fixture_layout(env), env.object_poses()
+        env.reset(0)
+        layout_0 = _fixture_layout(env)
+        env.resettle(1)
+        np.testing.assert_array_equal(_fixture_layout(env), layout_1)
+        for name, pose in env.object_poses().items():
+            np.testing.assert_allclose(pose, objects_1[name], atol=1e-9)
+        env.reset(1)
+        np.testing.assert_array_equal(_fixture_layout(env), layout_1)
+    assert np.abs(layout_0 - layout_1)[:3].max() > 1e-3  # the cabinet stands elsewhere for init state 0
+
+
 def _rotation_from_axis_angle(v):
     angle = np.linalg.norm(v)
     k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / angle

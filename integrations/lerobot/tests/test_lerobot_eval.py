@@ -1,6 +1,7 @@
-"""`lerobot-eval --policy.path=DIR` runs an exported tiny checkpoint for one short episode of libero_spatial task 0
+"""`lerobot-eval --policy.path=DIR` runs an exported tiny checkpoint for short episodes of libero_spatial task 0
 on this project's simulator package, through the init-state shim (`worlddit lerobot-libero-config`), unpatched,
-and executes the actions this project's own loop executes in its simulator on the same init state."""
+and executes the actions this project's own loop executes in its simulator on the same init states: the second
+episode as well, whose scene (its fixtures' layout) LeRobot seeds apart from the first."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from pipeline.encoders import load_encoders
 from simulator import LiberoEnv, frames_from_obs, state_from_obs
 from simulator.protocol import CAMERA_SIZE
 
-SUITE, STEPS, TOLERANCE = "libero_spatial", 6, 1e-6
+SUITE, STEPS, EPISODES, TOLERANCE = "libero_spatial", 6, 2, 1e-6
 
 
 # lerobot-eval's own main, with the actions the plugin hands it logged (its --eval.recording cannot record
@@ -47,28 +48,31 @@ finally:
 
 
 def lerobot_eval(exported: Path, out: Path, shim: Path) -> tuple[dict, np.ndarray]:
-    """One episode of task 0 (init state 0) -> (eval_info.json, the (steps, 7) actions it executed)."""
+    """EPISODES episodes of task 0 (init states 0, 1, ...) -> (eval_info.json, the (episodes, steps, 7) actions
+    they executed)."""
     args = [f"--policy.path={exported}", "--policy.device=cpu", f"--policy.suite={SUITE}", "--env.type=libero",
             f"--env.task={SUITE}", "--env.task_ids=[0]", f"--env.observation_height={CAMERA_SIZE}",
-            f"--env.observation_width={CAMERA_SIZE}", f"--env.episode_length={STEPS}", "--eval.n_episodes=1",
+            f"--env.observation_width={CAMERA_SIZE}", f"--env.episode_length={STEPS}", f"--eval.n_episodes={EPISODES}",
             "--eval.batch_size=1", "--seed=0", f"--output_dir={out}"]
     env = {**os.environ, "LIBERO_CONFIG_PATH": str(shim), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     log = out.parent / "actions.json"
     result = subprocess.run([sys.executable, "-c", DRIVER, str(log), *args], env=env, capture_output=True, text=True,
                             timeout=850)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
-    return json.loads((out / "eval_info.json").read_text()), np.array(json.loads(log.read_text()))[:, 0]
+    executed = np.array(json.loads(log.read_text()))[:, 0]
+    return json.loads((out / "eval_info.json").read_text()), executed.reshape(EPISODES, -1, executed.shape[-1])
 
 
-def native_actions(checkpoint: Path, task) -> np.ndarray:
+def native_actions(checkpoint: Path, task, init_index: int) -> np.ndarray:
     """`worlddit eval`'s loop for the same episode: this project's simulator, observation functions and Agent."""
     policy, meta = load_policy(checkpoint, "cpu")
     image, text = load_encoders(meta["encoders"], "cpu", meta["encoders"]["compute_dtype"])
     agent = Agent(policy, image, text, torch.device("cpu"))
-    agent.start(0, meta["cache"]["instructions"][task.name], Episode(SUITE, 0, task.name, task.language, 0).seed(0))
+    episode = Episode(SUITE, 0, task.name, task.language, init_index)
+    agent.start(0, meta["cache"]["instructions"][task.name], episode.seed(0))
     actions = []
     with LiberoEnv(SUITE, 0) as env:
-        obs = env.reset(0)
+        obs = env.reset(init_index)
         for _ in range(STEPS):
             state = state_from_obs(obs)
             agent.observe({0: {**frames_from_obs(obs), "ee": state["ee"], "gripper": state["gripper"]}})
@@ -80,14 +84,15 @@ def native_actions(checkpoint: Path, task) -> np.ndarray:
 
 
 @pytest.mark.timeout(900)
-def test_one_episode_of_lerobot_eval_executes_the_native_actions(exported, checkpoint, task, tmp_path):
+def test_lerobot_eval_executes_the_native_actions_episode_by_episode(exported, checkpoint, task, tmp_path):
     info, executed = lerobot_eval(exported, tmp_path / "eval", write_libero_config(tmp_path / "libero", [SUITE]))
     (result,) = info["per_task"]
-    assert (result["task_group"], result["task_id"], len(result["metrics"]["successes"])) == (SUITE, 0, 1)
-    want = native_actions(checkpoint, task)
-    assert executed.shape == want.shape == (STEPS, 7)
-    assert np.abs(executed - want).max() <= TOLERANCE
-    assert np.abs(np.diff(want[:, :6], axis=0)).max() > 1e-3  # not a constant action
+    assert (result["task_group"], result["task_id"], len(result["metrics"]["successes"])) == (SUITE, 0, EPISODES)
+    want = np.stack([native_actions(checkpoint, task, init_index) for init_index in range(EPISODES)])
+    assert executed.shape == want.shape == (EPISODES, STEPS, 7)
+    for init_index in range(EPISODES):
+        assert np.abs(executed[init_index] - want[init_index]).max() <= TOLERANCE, f"init state {init_index}"
+    assert np.abs(np.diff(want[0, :, :6], axis=0)).max() > 1e-3  # not a constant action
     summary, outcomes = load_result(tmp_path / "eval")  # what `worlddit compare` reads of LeRobot's own file
-    assert (summary["suite"], summary["episodes"], summary["tasks"][0]["task_name"]) == (SUITE, 1, task.name)
-    assert outcomes == {(0, 0): bool(result["metrics"]["successes"][0])}
+    assert (summary["suite"], summary["episodes"], summary["tasks"][0]["task_name"]) == (SUITE, EPISODES, task.name)
+    assert outcomes == {(0, k): bool(ok) for k, ok in enumerate(result["metrics"]["successes"])}
