@@ -1,7 +1,8 @@
 """`lerobot-eval --policy.path=DIR` runs an exported tiny checkpoint for short episodes of libero_spatial task 0
 on this project's simulator package, through the init-state shim (`worlddit lerobot-libero-config`), unpatched,
 and executes the actions this project's own loop executes in its simulator on the same init states: the second
-episode as well, whose scene (its fixtures' layout) LeRobot seeds apart from the first."""
+episode as well, whose scene (its fixtures' layout) LeRobot seeds apart from the first. They agree within 1e-6,
+and bit for bit once the state's axis-angle is computed as LeRobot computes it."""
 
 from __future__ import annotations
 
@@ -63,8 +64,16 @@ def lerobot_eval(exported: Path, out: Path, shim: Path) -> tuple[dict, np.ndarra
     return json.loads((out / "eval_info.json").read_text()), executed.reshape(EPISODES, -1, executed.shape[-1])
 
 
-def native_actions(checkpoint: Path, task, init_index: int) -> np.ndarray:
-    """`worlddit eval`'s loop for the same episode: this project's simulator, observation functions and Agent."""
+def lerobot_axis_angle(quat: np.ndarray) -> np.ndarray:
+    """The end effector's axis-angle as LeRobot's LIBERO env processor computes it (float32 arithmetic)."""
+    from lerobot.processor.env_processor import LiberoProcessorStep
+
+    return LiberoProcessorStep()._quat2axisangle(torch.from_numpy(np.asarray(quat)[None]))[0].double().numpy()
+
+
+def native_actions(checkpoint: Path, task, init_index: int, lerobot_state: bool = False) -> np.ndarray:
+    """`worlddit eval`'s loop for the same episode: this project's simulator, observation functions and Agent;
+    with `lerobot_state`, the state's axis-angle taken as LeRobot takes it instead of in float64."""
     policy, meta = load_policy(checkpoint, "cpu")
     image, text = load_encoders(meta["encoders"], "cpu", meta["encoders"]["compute_dtype"])
     agent = Agent(policy, image, text, torch.device("cpu"))
@@ -75,6 +84,8 @@ def native_actions(checkpoint: Path, task, init_index: int) -> np.ndarray:
         obs = env.reset(init_index)
         for _ in range(STEPS):
             state = state_from_obs(obs)
+            if lerobot_state:
+                state["ee"] = np.concatenate([state["ee"][:3], lerobot_axis_angle(obs["robot0_eef_quat"])])
             agent.observe({0: {**frames_from_obs(obs), "ee": state["ee"], "gripper": state["gripper"]}})
             actions.append(agent.act([0])[0][0])
             obs, _, done, _ = env.step(actions[-1])
@@ -93,6 +104,9 @@ def test_lerobot_eval_executes_the_native_actions_episode_by_episode(exported, c
     for init_index in range(EPISODES):
         assert np.abs(executed[init_index] - want[init_index]).max() <= TOLERANCE, f"init state {init_index}"
     assert np.abs(np.diff(want[0, :, :6], axis=0)).max() > 1e-3  # not a constant action
+    # The one difference left is the state's float32 axis-angle: with LeRobot's, the actions are LeRobot's bit for bit.
+    same_state = np.stack([native_actions(checkpoint, task, i, lerobot_state=True) for i in range(EPISODES)])
+    np.testing.assert_array_equal(executed, same_state)
     summary, outcomes = load_result(tmp_path / "eval")  # what `worlddit compare` reads of LeRobot's own file
     assert (summary["suite"], summary["episodes"], summary["tasks"][0]["task_name"]) == (SUITE, EPISODES, task.name)
     assert outcomes == {(0, k): bool(ok) for k, ok in enumerate(result["metrics"]["successes"])}
