@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import logging
 import math
 import os
@@ -18,6 +17,7 @@ import numpy as np
 
 from cache_schemas import v1, v2
 from common.errors import UserError
+from common.files import read_json_object
 
 
 class CacheError(UserError, RuntimeError):
@@ -44,14 +44,8 @@ def is_build_record(data) -> bool:
 
 
 def read_manifest(path: Path) -> dict:
-    """A manifest.json's contents; one that is no JSON object is refused naming the file."""
-    try:
-        data = json.loads(path.read_bytes())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise CacheError(f"{path}: not readable as JSON ({e})") from None
-    if not isinstance(data, dict):
-        raise CacheError(f"{path}: a JSON {type(data).__name__}, expected an object")
-    return data
+    """A manifest.json's contents; one that is no JSON object (or far too large for one) is refused naming the file."""
+    return read_json_object(path, CacheError)
 
 
 def check_manifest(manifest: dict, where: Path) -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import re
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from torch import nn
 
 from common.devices import resolve_device
 from common.errors import ConfigError, UserError
+from common.files import read_json_object
 from pipeline import tiny_encoders  # noqa: F401  (registers the tiny test/demo ViT with timm)
 from pipeline.preprocess import IMAGE_SIZE, PATCH_SIZE
 
@@ -171,23 +171,13 @@ def check_image_name(name: str) -> None:
                                f"{IMAGE_ENCODER_DEFAULT}); hub schemes such as hf-hub: are not loaded")
 
 
-def _read_json_object(path: Path) -> dict:
-    try:
-        data = json.loads(path.read_bytes())
-    except (OSError, ValueError, UnicodeDecodeError) as e:
-        raise EncoderNameError(f"{path}: not readable as JSON ({e})") from None
-    if not isinstance(data, dict):
-        raise EncoderNameError(f"{path}: a JSON {type(data).__name__}, expected an object")
-    return data
-
-
 def check_text_folder(folder: Path, random: bool) -> None:
     """A save_pretrained folder of a CLIP text tower: its config (a CLIP one, no custom code), a tokenizer, and
     (unless random) safetensors weights. Refused in one line naming the file and the key."""
-    config = _read_json_object(folder / "config.json")
+    config = read_json_object(folder / "config.json", EncoderNameError)
     for name in ("config.json", "tokenizer_config.json"):
         data = config if name == "config.json" else (
-            _read_json_object(folder / name) if (folder / name).is_file() else {})
+            read_json_object(folder / name, EncoderNameError) if (folder / name).is_file() else {})
         if "auto_map" in data:
             raise EncoderNameError(f"{folder / name}: auto_map asks to run the folder's own Python code; refused "
                                    f"(a CLIP text encoder needs none)")
