@@ -7,6 +7,7 @@ from a config: the episode plan and its split across torchrun ranks, checkpoint 
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from collections import deque
 from datetime import timedelta
@@ -315,6 +316,11 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
                               f"or choose another --out")
         return
     refuse_other_settings(previous, settings, RESUME_KEYS)
+    threads = json.loads(previous.read_text()).get("torch_threads") if previous.exists() else None
+    if threads not in (None, settings["torch_threads"]):
+        print(f"[eval] warning: {out} was run with {threads} torch threads, this run has {settings['torch_threads']}: "
+              f"on the CPU the policy's last bits follow the thread count, so its episodes are comparable with "
+              f"other runs' by rate, not one by one (OMP_NUM_THREADS={threads} resumes as it was)", flush=True)
 
 
 def _barrier(world_size: int) -> None:

@@ -132,16 +132,20 @@ def test_summary_counts_errors_as_failures_and_averages_tasks():
     assert "75.0%" in table and "mean success 62.5%" in table and "--resume runs them again" in table
 
 
-def test_out_dir_guard(tmp_path):
+def test_out_dir_guard(tmp_path, capsys):
     log = ResultsLog(tmp_path / "results.jsonl")
     settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01, "seed": 0,
-                "env_seeds": "init index", "shard_index": 0, "shard_count": 1, "probe": None}
+                "env_seeds": "init index", "shard_index": 0, "shard_count": 1, "probe": None, "torch_threads": 1}
     _check_out_dir(tmp_path, log, settings, resume=False)  # empty: fine
     log.append(_result(0, 0, True))
     with pytest.raises(ConfigError, match="--resume"):
         _check_out_dir(tmp_path, log, settings, resume=False)
     (tmp_path / "eval_config.json").write_text(json.dumps(settings))
     _check_out_dir(tmp_path, log, settings, resume=True)
+    assert "warning" not in capsys.readouterr().out
+    (tmp_path / "eval_config.json").write_text(json.dumps({**settings, "torch_threads": 2}))
+    _check_out_dir(tmp_path, log, {**settings, "torch_threads": 1}, resume=True)  # resumed, with a warning
+    assert "run with 2 torch threads, this run has 1" in capsys.readouterr().out
     with pytest.raises(ConfigError, match="max_steps: recorded 220, now 6"):
         _check_out_dir(tmp_path, log, {**settings, "max_steps": 6}, resume=True)
     older = {k: v for k, v in settings.items() if k != "env_seeds"}  # a folder of the rule "every reset seeded 0"
