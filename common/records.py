@@ -41,13 +41,15 @@ def describe_differences(recorded: dict, requested: dict) -> str:
     return "; ".join(diff[:SHOWN]) + more
 
 
-def refuse_other_settings(recorded: Path, settings: dict, keys: tuple[str, ...]) -> None:
+def refuse_other_settings(recorded: Path, settings: dict, keys: tuple[str, ...]) -> dict:
     """A run resumed in the folder of `recorded` (the JSON settings it was started with) must agree with it on
-    `keys`, or its results would mix with the earlier ones: a ConfigError naming each difference."""
+    `keys`, or its results would mix with the earlier ones: a ConfigError naming each difference. Returns the
+    recorded settings ({} where there are none)."""
     if not recorded.exists():
-        return
+        return {}
     old = json.loads(recorded.read_text())
     changed = describe_differences({k: old.get(k) for k in keys}, {k: settings[k] for k in keys})
     if changed:
         raise ConfigError(f"--resume: {recorded.parent} was run with other settings ({changed}); its results "
                           f"would mix with these: choose another --out")
+    return old

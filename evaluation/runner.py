@@ -7,7 +7,6 @@ from a config: the episode plan and its split across torchrun ranks, checkpoint 
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from collections import deque
 from datetime import timedelta
@@ -315,8 +314,7 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
             raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
                               f"or choose another --out")
         return
-    refuse_other_settings(previous, settings, RESUME_KEYS)
-    threads = json.loads(previous.read_text()).get("torch_threads") if previous.exists() else None
+    threads = refuse_other_settings(previous, settings, RESUME_KEYS).get("torch_threads")
     if threads not in (None, settings["torch_threads"]):
         print(f"[eval] warning: {out} was run with {threads} torch threads, this run has {settings['torch_threads']}: "
               f"on the CPU the policy's last bits follow the thread count, so its episodes are comparable with "
