@@ -82,10 +82,7 @@ class LiberoEnv:
     def reset(self, init_index: int) -> dict:
         """Seed (`env_seed`), rebuild, load init state `init_index`, settle; returns the observation the policy
         sees first."""
-        self._env.seed(env_seed(init_index))
-        self._env.reset()
-        self._scene_of = init_index
-        return self._settle(init_index)
+        return self._reset_scene(init_index, hard=True)
 
     def resettle(self, init_index: int) -> dict:
         """`reset(init_index)` without rebuilding the scene: robosuite's soft reset (MuJoCo's data cleared, its
@@ -93,10 +90,12 @@ class LiberoEnv:
         settled: the objects settle as after `reset` (to rounding) at a sixth of its cost, for settling many init
         states of one task (`simulator.fingerprint`). The robot's controller is not rebuilt, so its joints settle
         a little apart: not for episodes."""
-        if self._scene_of is None:
-            return self.reset(init_index)
+        return self._reset_scene(init_index, hard=self._scene_of is None)
+
+    def _reset_scene(self, init_index: int, hard: bool) -> dict:
+        """Seed for `init_index`, reset (a hard one rebuilds the scene), load the init state and settle."""
         self._env.seed(env_seed(init_index))
-        self.raw.hard_reset = False
+        self.raw.hard_reset = hard
         try:
             self._env.reset()
         finally:
