@@ -1,8 +1,10 @@
 """`worlddit demo-data`: record scripted-expert demonstrations as raw LIBERO HDF5 files, one per task.
 
-Per init state, a fast non-rendered probe tries a few grasp offsets until the expert succeeds; the chosen
-plan is then run again with rendering and recorded. Both runs go through `simulator.LiberoEnv`, so the first
-recorded frame is exactly the one the evaluator sees for that init state. Only successful episodes are kept.
+Per init state, the first grasp offset is run with rendering and recorded at once (it works from almost every
+init state); only when it fails does a fast non-rendered probe try the other offsets, and the first that works
+is run again with rendering. Rendering does not change the physics, so a rendered run repeats its probe. Every
+run goes through `simulator.LiberoEnv`, so the first recorded frame is exactly the one the evaluator sees for
+that init state. Only successful episodes are kept.
 """
 
 from __future__ import annotations
@@ -150,9 +152,9 @@ class DemoEpisode:
     init_index: int
     success: bool
     grasp_offset_y: float | None  # the offset recorded, None when no offset worked
-    probe_tries: int
-    probe_seconds: float
-    record_seconds: float
+    probe_tries: int  # offsets tried, the first (rendered) one included
+    probe_seconds: float  # the non-rendered tries of the other offsets (0 when the first worked)
+    record_seconds: float  # the rendered runs
     steps: int
 
 
@@ -170,14 +172,15 @@ def _load_episode(path: Path) -> tuple[DemoEpisode, RawDemo | None]:
     return result, demo
 
 
-def find_plan(probe_env: LiberoEnv, init_index: int, **kwargs) -> tuple[float | None, int, Rollout | None]:
-    """The first grasp offset with which the expert succeeds from `init_index` (non-rendered tries):
+def find_plan(probe_env: LiberoEnv, init_index: int, offsets: tuple[float, ...] = GRASP_OFFSETS_Y,
+              **kwargs) -> tuple[float | None, int, Rollout | None]:
+    """The first of `offsets` with which the expert succeeds from `init_index` (non-rendered tries):
     (offset or None, tries, the successful rollout or None). kwargs go to `rollout`."""
-    for tries, offset in enumerate(GRASP_OFFSETS_Y, start=1):
+    for tries, offset in enumerate(offsets, start=1):
         result = rollout(probe_env, init_index, GraspPlan(grasp_offset_y=offset), **kwargs)
         if result.success:
             return offset, tries, result
-    return None, len(GRASP_OFFSETS_Y), None
+    return None, len(offsets), None
 
 
 def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list[int]) -> list[DemoEpisode]:
@@ -190,22 +193,24 @@ def _record_init_states(cfg: DemoDataConfig, task_index: int, init_indices: list
     with LiberoEnv(cfg.suite, task_index, render=False) as probe_env, LiberoEnv(cfg.suite, task_index) as record_env:
         for init_index in todo:
             noise = dict(noise=cfg.noise, seed=action_noise_seed(cfg.seed, task_index, init_index))
+            record = dict(noise, steps_after_success=cfg.steps_after_success)
+            chosen, tries, probe_seconds = GRASP_OFFSETS_Y[0], 1, 0.0
             t0 = time.perf_counter()
-            chosen, tries, _ = find_plan(probe_env, init_index, **noise)
-            t1 = time.perf_counter()
-            recorded = None
-            if chosen is not None:
-                recorded = rollout(record_env, init_index, GraspPlan(grasp_offset_y=chosen), **noise,
-                                   steps_after_success=cfg.steps_after_success)
-            t2 = time.perf_counter()
-            # Rendering does not change the physics, so the rerun repeats the probe; kept only if it succeeded.
-            success = recorded is not None and recorded.success
-            result = DemoEpisode(task_index, init_index, success, chosen, tries, t1 - t0, t2 - t1,
-                                   recorded.steps if recorded else 0)
+            recorded = rollout(record_env, init_index, GraspPlan(grasp_offset_y=chosen), **record)
+            if not recorded.success:
+                t1 = time.perf_counter()
+                chosen, more, _ = find_plan(probe_env, init_index, GRASP_OFFSETS_Y[1:], **noise)
+                probe_seconds, tries = time.perf_counter() - t1, tries + more
+                recorded = None if chosen is None else rollout(record_env, init_index,
+                                                                 GraspPlan(grasp_offset_y=chosen), **record)
+            record_seconds = time.perf_counter() - t0 - probe_seconds
+            success = recorded is not None and recorded.success  # a rerun that fails its probe is not kept
+            result = DemoEpisode(task_index, init_index, success, chosen, tries, probe_seconds, record_seconds,
+                                 recorded.steps if recorded else 0)
             _save_episode(episode_file(out, task_index, init_index), result, recorded.demo if success else None)
             print(f"[demo-data] task {task_index} init {init_index}: "
-                  f"{'recorded' if success else 'FAILED'} (offset {chosen}, {tries} probe tries, "
-                  f"{recorded.steps if recorded else 0} steps, {t1 - t0:.1f}s probe + {t2 - t1:.1f}s record)",
+                  f"{'recorded' if success else 'FAILED'} (offset {chosen}, {tries} tries, "
+                  f"{result.steps} steps, {probe_seconds:.1f}s probe + {record_seconds:.1f}s record)",
                   flush=True)
     return [_load_episode(episode_file(out, task_index, i))[0] for i in init_indices]
 

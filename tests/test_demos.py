@@ -39,6 +39,17 @@ def test_noise_is_executed_and_reproducible():
         assert not np.allclose(final_state(0.3, action_noise_seed(1, 0, 1)), noisy)
 
 
+def test_rendering_does_not_change_the_physics():
+    """The recorder records the first grasp offset at once and probes without rendering only when it fails:
+    both rely on a rendered run repeating a non-rendered one's states exactly."""
+    def final_state(env):
+        rollout(env, 2, GraspPlan(), noise=0.3, seed=action_noise_seed(0, 0, 2), max_steps=8)
+        return env.sim_state()
+
+    with LiberoEnv("libero_spatial", 0, render=False) as probe, LiberoEnv("libero_spatial", 0) as renderer:
+        np.testing.assert_array_equal(final_state(renderer), final_state(probe))
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """A short rendered recording (a few steps: the layout, not the task, is under test) written to disk."""
@@ -115,6 +126,38 @@ def test_finished_episodes_survive_a_crash_and_are_not_recorded_again(recorded, 
     np.testing.assert_array_equal(loaded.agentview_rgb, demo.agentview_rgb)
     # A rerun finds init state 7 done: no simulator is built, the saved result comes back.
     assert _record_init_states(DemoDataConfig("libero_spatial", tmp_path), 0, [7]) == [result]
+
+
+def test_the_first_offset_is_recorded_at_once_and_the_others_probed_only_when_it_fails(recorded, tmp_path,
+                                                                                     monkeypatch):
+    import demos.record as record
+
+    _, demo = recorded
+    offsets, calls = record.GRASP_OFFSETS_Y, []
+
+    class Env:  # stands in for LiberoEnv: only whether it renders matters here
+        def __init__(self, suite, task_index, render=True):
+            self.render = render
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            pass
+
+    def fake_rollout(env, init_index, plan, **kwargs):  # init 0: the first offset works; init 1: the third
+        calls.append((init_index, env.render, plan.grasp_offset_y))
+        success = plan.grasp_offset_y == offsets[0 if init_index == 0 else 2]
+        return record.Rollout(success, 4, 4, demo if env.render else None)
+
+    monkeypatch.setattr(record, "LiberoEnv", Env)
+    monkeypatch.setattr(record, "rollout", fake_rollout)
+    results = record._record_init_states(DemoDataConfig("libero_spatial", tmp_path), 0, [0, 1])
+    assert calls == [(0, True, offsets[0]),
+                     (1, True, offsets[0]), (1, False, offsets[1]), (1, False, offsets[2]), (1, True, offsets[2])]
+    assert [(r.success, r.grasp_offset_y, r.probe_tries) for r in results] == [(True, offsets[0], 1),
+                                                                                (True, offsets[2], 3)]
+    assert results[0].probe_seconds == 0
 
 
 def test_frames_rendered_from_a_non_rendered_runs_states_match_the_recorded_frames(recorded):
