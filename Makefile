@@ -10,8 +10,8 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-robustness demo-lerobot demo-language \
-        demo-language-probe bench gpu-check
+.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-robustness demo-ablation \
+        demo-lerobot demo-language demo-language-probe bench gpu-check
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -96,8 +96,15 @@ DEMO_HELDOUT    ?= 10
 DEMO_HELDOUT_FIRST := $(shell echo $$((50 - $(DEMO_HELDOUT))))
 DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
                   --text-encoder $(DEMO)/encoders/text
-DEMO_EVAL       = $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
+# Stage two on the demo's caches (a run's --out and --seed follow), and stage three of a run folder ($(1)) on the
+# held-out or the demonstrated init states (its --out follows): `demo` and `demo-ablation` share them.
+DEMO_TRAIN      = $(WORLDDIT) train $(foreach s,$(DEMO_SETS),--cache $(DEMO)/cache_$(s)) --preset demo \
+                  $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) \
+                  $(DEMO_TRAIN_FLAGS) --resume
+demo_eval       = $(WORLDDIT) eval $(1)/checkpoints/last --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
                   --num-envs $(DEMO_EVAL_ENVS) --video --resume
+DEMO_HELDOUT_INITS = --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT)
+DEMO_SEEN_INITS    = --first-init 0 --episodes-per-task $(DEMO_SEEN)
 
 demo:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
@@ -123,14 +130,11 @@ demo:
 	for set in $(DEMO_SETS); do $(WORLDDIT) cache $(DEMO)/raw_$$set --suite $(DEMO_SUITE) \
 	    --out $(DEMO)/cache_$$set $(DEMO_ENC) --val-fraction 0.05 --overwrite $(DEMO_CACHE_FLAGS) || exit 1; done
 	@echo "== 4/6 stage two: train"
-	$(WORLDDIT) train $(foreach s,$(DEMO_SETS),--cache $(DEMO)/cache_$(s)) \
-	    --out $(DEMO)/run --preset demo --seed $(DEMO_SEED) \
-	    $(if $(DEMO_STEPS),--max-steps $(DEMO_STEPS)) $(if $(DEMO_BATCH),--batch-size $(DEMO_BATCH)) \
-	    $(if $(DEMO_OBJECTIVE),--objective $(DEMO_OBJECTIVE)) $(DEMO_TRAIN_FLAGS) --resume
+	$(DEMO_TRAIN) --out $(DEMO)/run --seed $(DEMO_SEED) $(if $(DEMO_OBJECTIVE),--objective $(DEMO_OBJECTIVE))
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
-	$(DEMO_EVAL) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) --out $(DEMO)/eval_heldout
+	$(call demo_eval,$(DEMO)/run) $(DEMO_HELDOUT_INITS) --out $(DEMO)/eval_heldout
 	@echo "== 6/6 stage three: demonstrated init states 0..$$(($(DEMO_SEEN)-1))"
-	$(DEMO_EVAL) --first-init 0 --episodes-per-task $(DEMO_SEEN) --out $(DEMO)/eval_seen
+	$(call demo_eval,$(DEMO)/run) $(DEMO_SEEN_INITS) --out $(DEMO)/eval_seen
 	@echo "videos: $(DEMO)/eval_heldout/videos/"
 
 # After `make demo`: its policy on the LIBERO-PRO perturbations of its own task (changed words, swapped positions,
@@ -140,6 +144,21 @@ demo-robustness:
 	for p in $(DEMO_PERTURBATIONS); do $(WORLDDIT) eval $(DEMO)/run/checkpoints/last --suite $(DEMO_SUITE)_$$p \
 	    --tasks $(DEMO_TASK) --num-envs $(DEMO_EVAL_ENVS) --first-init $(DEMO_HELDOUT_FIRST) \
 	    --episodes-per-task $(DEMO_HELDOUT) --resume --out $(DEMO)/robust_$$p || exit 1; done
+
+# After `make demo`: the world objective's ablation on its caches. Each objective (the default, and action-only:
+# the RGB loss weighted 0, its tokens and head built but not trained) trained with every seed of ABLATION_SEEDS
+# and evaluated like the demo's run, in $(DEMO)/ablation/OBJECTIVE-seedS/; then `worlddit compare-seeds` on the
+# held-out and the demonstrated init states (docs/DEMO_RESULTS.md). Six trainings: about 5 hours on 2 CPU cores,
+# about 1.5 on a GPU node. Every run resumes.
+ABLATION_SEEDS  ?= 0 1 2
+ABLATION        = $(DEMO)/ablation
+demo-ablation:
+	for objective in world action-only; do for seed in $(ABLATION_SEEDS); do run=$(ABLATION)/$$objective-seed$$seed; \
+	    $(DEMO_TRAIN) --out $$run --seed $$seed --objective $$objective && \
+	    $(call demo_eval,$$run) $(DEMO_HELDOUT_INITS) --out $$run/eval_heldout && \
+	    $(call demo_eval,$$run) $(DEMO_SEEN_INITS) --out $$run/eval_seen || exit 1; done; done
+	for inits in heldout seen; do $(WORLDDIT) compare-seeds "$(ABLATION)/world-seed*/eval_$$inits" \
+	    "$(ABLATION)/action-only-seed*/eval_$$inits" || exit 1; done
 
 # After `make demo`: its policy judged by a second evaluator, LeRobot's `lerobot-eval` through the plugin
 # (docs/LEROBOT.md; LEROBOT_VENV from integrations/lerobot/install.sh), on the same init states 0..N-1 with the

@@ -474,6 +474,20 @@ def compare_(
                                  str(result_b)))
 
 
+@app.command("compare-seeds")
+def compare_seeds(
+    arm_a: str = typer.Argument(..., help="A glob of arm A's eval folders, one per training seed (quote it), "
+                                "e.g. 'demo_out/ablation/world-seed*/eval_heldout'."),
+    arm_b: str = typer.Argument(..., help="Arm B's, on the same episodes."),
+) -> None:
+    """Two training configurations over several seeds each: per seed and pooled, B - A with its interval, and a
+    difference claimed only beyond the spread between seeds."""
+    from evaluation.seeds import compare_arms, format_arms, load_arm
+
+    a, b = load_arm(arm_a), load_arm(arm_b)
+    typer.echo(format_arms(a, b, compare_arms(a, b), arm_a, arm_b))
+
+
 @app.command("select")
 def select_(
     checkpoints: List[Path] = typer.Argument(..., help="Checkpoint folders, or run folders (all their checkpoints)."),

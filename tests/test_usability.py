@@ -275,7 +275,7 @@ def test_dtype_auto_depends_on_the_device_type_alone(monkeypatch):
 
 
 MAKE_TARGETS = ("cache", "inspect", "train", "pretrain", "finetune", "eval", "params", "demo", "demo-robustness",
-                "demo-lerobot", "demo-language", "demo-language-probe")
+                "demo-ablation", "demo-lerobot", "demo-language", "demo-language-probe")
 
 
 def test_every_worlddit_line_of_the_makefile_names_a_command_and_options_the_cli_has():
@@ -291,7 +291,7 @@ def test_every_worlddit_line_of_the_makefile_names_a_command_and_options_the_cli
                           capture_output=True, text=True, check=True).stdout.replace("\\\n", " ")
     calls = re.findall(r"\bworlddit ([a-z][a-z-]*)([^;&|\n]*)", text)
     assert {name for name, _ in calls} >= {"cache", "train", "eval", "demo-data", "pretrain-encoder", "compare",
-                                           "export-lerobot", "lerobot-libero-config"}, calls
+                                           "export-lerobot", "lerobot-libero-config", "compare-seeds"}, calls
     for name, rest in calls:
         assert name in commands, f"make runs `worlddit {name}`, which the CLI does not have"
         known = {opt for param in commands[name].params for opt in (*param.opts, *param.secondary_opts)}

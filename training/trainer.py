@@ -39,6 +39,7 @@ from training.optim import build_ema, build_optimizer, build_scheduler
 from training.order import DataOrder, noise_seed
 
 LOSSES = ("loss", "loss_action", "loss_rgb")
+TRAIN_CONFIG = "train_config.json"  # the run's settings, in its folder
 VAL_STREAM = 1  # noise stream of validation batches (training uses 0)
 
 
@@ -304,7 +305,7 @@ class Trainer:
         """Rank 0: the run folder with its config, the metrics log (trimmed to the step resumed from), the plan."""
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(cfg.out / "train_config.json", cfg.to_dict())
+        atomic_write_json(cfg.out / TRAIN_CONFIG, cfg.to_dict())
         print(self.plan(), flush=True)
         if not len(self.index.windows("val")):
             print("[train] the caches' val split has no windows: no validation loss will be logged (build the "

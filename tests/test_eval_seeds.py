@@ -1,0 +1,78 @@
+"""`worlddit compare-seeds`: an ablation's two arms over several training seeds, pooled and against the spread
+between seeds. No simulator: eval folders and run folders written as `eval` and `train` write them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from common.errors import ConfigError
+from evaluation.results import RESULTS, SETTINGS, SUMMARY, EpisodeResult, ResultsLog, plan_episodes, summarize
+from evaluation.seeds import compare_arms, load_arm
+from training.metrics_log import METRICS
+from training.trainer import TRAIN_CONFIG
+from test_eval_units import TASKS
+
+
+def seed_run(root, arm, seed, successes, val_losses=(0.2, 0.05), first_init=40, episodes=10, finished=None):
+    """ROOT/ARM-seedS/: a run folder (its train_config.json and metrics.jsonl) and its eval_heldout folder, task
+    0's first `successes` episodes succeeding; `finished` episodes of the plan (all by default) have run."""
+    run = root / f"{arm}-seed{seed}"
+    (run / "checkpoints" / "last").mkdir(parents=True)
+    (run / TRAIN_CONFIG).write_text(json.dumps({"seed": seed}))
+    rows = [{"step": 500 * (i + 1), "val_loss_action": v, "val_loss": 2 * v} for i, v in enumerate(val_losses)]
+    (run / METRICS).write_text("".join(json.dumps(row) + "\n" for row in [{"step": 10, "loss": 1.0}, *rows]))
+    plan = plan_episodes("libero_spatial", TASKS[:1], first_init=first_init, count=episodes)
+    results = [EpisodeResult("libero_spatial", e.task, e.task_name, e.init_index, k < successes, 100, 1.0)
+               for k, e in enumerate(plan)][:finished]
+    folder = run / "eval_heldout"
+    folder.mkdir()
+    log = ResultsLog(folder / RESULTS)
+    for r in results:
+        log.append(r)
+    (folder / SUMMARY).write_text(json.dumps(summarize(plan, results)))
+    (folder / SETTINGS).write_text(json.dumps({"checkpoint": str((run / "checkpoints" / "last").resolve())}))
+    return folder
+
+
+def test_an_arm_is_its_seeds_pooled_with_their_losses(tmp_path):
+    for seed, successes in enumerate((2, 3, 2)):
+        seed_run(tmp_path, "action-only", seed, successes, val_losses=(0.3, 0.1 + seed / 100))
+    arm = load_arm(str(tmp_path / "action-only-seed*" / "eval_heldout"))
+    assert [(r.seed, r.successes, r.episodes) for r in arm] == [(0, 2, 10), (1, 3, 10), (2, 2, 10)]
+    assert [r.val_action_loss for r in arm] == pytest.approx([0.10, 0.11, 0.12])  # the last validation row's
+
+
+def test_a_difference_is_claimed_only_beyond_the_seed_spread(tmp_path):
+    for seed, (world, action_only) in enumerate(((8, 2), (9, 3), (7, 2))):
+        seed_run(tmp_path, "world", seed, world)
+        seed_run(tmp_path, "action-only", seed, action_only)
+    seed_run(tmp_path, "wide", 0, 9)
+    seed_run(tmp_path, "wide", 1, 1)  # one seed far below: the ranges overlap
+    world, action_only, wide = (load_arm(str(tmp_path / f"{a}-seed*" / "eval_heldout"))
+                                for a in ("world", "action-only", "wide"))
+    apart = compare_arms(action_only, world)
+    assert apart["pooled"] == [(7, 30), (24, 30)] and apart["seed_ranges"] == [(0.2, 0.3), (0.7, 0.9)]
+    assert apart["difference"] == pytest.approx(17 / 30) and apart["difference_95"][0] > 0
+    assert apart["seed_ranges_apart"] and apart["beyond_noise"]
+    overlapping = compare_arms(action_only, wide)  # pooled 10/20 against 7/30, seeds 10..90% against 20..30%
+    assert not overlapping["seed_ranges_apart"] and not overlapping["beyond_noise"]
+    output = CliRunner().invoke(app, ["compare-seeds", str(tmp_path / "action-only-seed*" / "eval_heldout"),
+                                      str(tmp_path / "world-seed*" / "eval_heldout")]).output
+    assert "B - A = +56.7 points pooled" in output and "beyond noise" in output and "apart" in output
+    assert " 24/30 " in output and "0.0500" in output  # the pooled row, a seed's last val action loss
+
+
+def test_an_arm_of_unlike_or_unfinished_evaluations_is_refused(tmp_path):
+    seed_run(tmp_path, "mixed", 0, 5)
+    seed_run(tmp_path, "mixed", 1, 5, first_init=0)  # other init states: not the same test
+    with pytest.raises(ConfigError, match="different suites or episodes"):
+        load_arm(str(tmp_path / "mixed-seed*" / "eval_heldout"))
+    seed_run(tmp_path, "cut", 0, 5, finished=6)
+    with pytest.raises(ConfigError, match="not a finished evaluation"):
+        load_arm(str(tmp_path / "cut-seed0" / "eval_heldout"))
+    with pytest.raises(ConfigError, match="matches no eval folder"):
+        load_arm(str(tmp_path / "none-seed*"))
