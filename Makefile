@@ -92,6 +92,8 @@ DEMO_WORKERS    ?= $(DEMO_CORES)
 DEMO_EVAL_ENVS  ?= $(DEMO_CORES)
 DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
+# 0: no time estimate at the start (a chain that calls `make demo` prints its own).
+DEMO_PLAN       ?= 1
 # Held-out evaluation: the last DEMO_HELDOUT of a task's 50 init states, none of them demonstrated.
 DEMO_HELDOUT_FIRST := $(shell echo $$((50 - $(DEMO_HELDOUT))))
 DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
@@ -109,11 +111,12 @@ DEMO_SEEN_INITS    = --first-init 0 --episodes-per-task $(DEMO_SEEN)
 demo:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
-	@gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
+	@test "$(DEMO_PLAN)" = 0 || { \
+	 gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
 	 echo "== make demo: $(DEMO_WORKERS) recording workers, $(DEMO_EVAL_ENVS) evaluation environments, training" \
 	      "on $$([ $$gpu = 1 ] && echo the GPU || echo the CPU); roughly" \
 	      "$$(( 60 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 20 / $(DEMO_CORES) )) minutes" \
-	      "(about 90 on 2 CPU cores: rendering scales with the cores, training with the GPU)"
+	      "(about 90 on 2 CPU cores: rendering scales with the cores, training with the GPU)"; }
 	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations: $(DEMO_SETS) (noise $(DEMO_NOISE); init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(if $(filter 1,$(DEMO_CLEAN)),$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
 	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --out $(DEMO)/raw_clean)
@@ -185,8 +188,9 @@ demo-lerobot:
 # plate. `make demo` with other defaults: the three tasks recorded, cached and trained together into one policy,
 # each evaluated on its held-out init states (eval_heldout/summary.json, per task). `make demo-language-probe` then
 # measures on that policy what the instruction does (docs/DEMO_RESULTS.md): every task's held-out init states with
-# each other task's instruction, with the text tokens zeroed and with an unrelated instruction, each episode
-# scored by all three tasks' goals (language_summary.json in each probe folder). Every step resumes.
+# each other task's instruction, with the text tokens zeroed, with an unrelated instruction and with LIBERO-PRO's
+# paraphrases (libero_goal_lan), each episode scored by all three tasks' goals (language_summary.json in each probe
+# folder). Every step resumes.
 # LANGUAGE_CLEAN=0 (`make demo DEMO_CLEAN=0`): the noise-injected recording only, the MAE on clean expert frames;
 # it halves the recording, the chain's longest part (the single-task demo's two variants score alike:
 # docs/DEMO_RESULTS.md); LANGUAGE_CLEAN=1 records the clean set too.
@@ -195,7 +199,10 @@ LANGUAGE_TASKS     ?= 1,4,8
 LANGUAGE_CLEAN     ?= 0
 LANGUAGE_UNRELATED ?= pick up the alphabet soup and place it in the basket
 comma := ,
-LANGUAGE_EVAL      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --suite libero_goal \
+# The policy's held-out init states in a suite ($(1)); the encoders named from $(LANGUAGE_DEMO) so that a policy
+# copied elsewhere with them (its checkpoint and encoders/) runs the probe (their checksums are checked).
+language_eval      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --suite $(1) \
+                     --image-weights $(LANGUAGE_DEMO)/encoders/mae.safetensors --text-encoder $(LANGUAGE_DEMO)/encoders/text \
                      --num-envs $(DEMO_EVAL_ENVS) --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT) \
                      --score-tasks $(LANGUAGE_TASKS) --resume
 
@@ -204,14 +211,18 @@ demo-language:
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
 	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 160) / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 80 / $(DEMO_CORES) )) minutes" \
 	      "(about $$(( $(LANGUAGE_CLEAN) ? 210 : 170 )) on 2 CPU cores; demo-language-probe about 220 / cores more)"
-	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN)
+	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN) \
+	    DEMO_PLAN=0
 
 demo-language-probe:
 	for b in $(subst $(comma), ,$(LANGUAGE_TASKS)); do \
 	    others=$$(echo $(LANGUAGE_TASKS) | tr , '\n' | grep -vx $$b | paste -sd, -); \
-	    $(LANGUAGE_EVAL) --tasks $$others --instruct-as $$b --out $(LANGUAGE_DEMO)/probe_instructed_as_$$b || exit 1; done
-	$(LANGUAGE_EVAL) --tasks $(LANGUAGE_TASKS) --zero-text --out $(LANGUAGE_DEMO)/probe_zero_text
-	$(LANGUAGE_EVAL) --tasks $(LANGUAGE_TASKS) --instruction "$(LANGUAGE_UNRELATED)" --out $(LANGUAGE_DEMO)/probe_unrelated
+	    $(call language_eval,libero_goal) --tasks $$others --instruct-as $$b \
+	    --out $(LANGUAGE_DEMO)/probe_instructed_as_$$b || exit 1; done
+	$(call language_eval,libero_goal) --tasks $(LANGUAGE_TASKS) --zero-text --out $(LANGUAGE_DEMO)/probe_zero_text
+	$(call language_eval,libero_goal) --tasks $(LANGUAGE_TASKS) --instruction "$(LANGUAGE_UNRELATED)" \
+	    --out $(LANGUAGE_DEMO)/probe_unrelated
+	$(call language_eval,libero_goal_lan) --tasks $(LANGUAGE_TASKS) --out $(LANGUAGE_DEMO)/probe_paraphrased
 	@echo "language probe: $(LANGUAGE_DEMO)/probe_*/language_summary.json"
 
 # BENCH_FRAMES=DIR: rendered LIBERO frames (`worlddit demo-frames`) for the cache format's compression figures.
