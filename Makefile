@@ -209,8 +209,8 @@ language_eval      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --su
 demo-language:
 	@gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
-	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 160) / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 80 / $(DEMO_CORES) )) minutes" \
-	      "(about $$(( $(LANGUAGE_CLEAN) ? 210 : 170 )) on 2 CPU cores; demo-language-probe about 220 / cores more)"
+	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 166) / $(DEMO_CORES) + ($$gpu ? 12 : 71) + 60 / $(DEMO_CORES) )) minutes" \
+	      "(about $$(( $(LANGUAGE_CLEAN) ? 220 : 185 )) on 2 CPU cores; demo-language-probe about 300 / cores more)"
 	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN) \
 	    DEMO_PLAN=0
 
