@@ -94,6 +94,8 @@ DEMO_SEEN       ?= 5
 DEMO_HELDOUT    ?= 10
 # 0: no time estimate at the start (a chain that calls `make demo` prints its own).
 DEMO_PLAN       ?= 1
+# For the estimates: 1 where torch sees a GPU (training runs there), else 0; a shell expression.
+DEMO_GPU        = $$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0)
 # Held-out evaluation: the last DEMO_HELDOUT of a task's 50 init states, none of them demonstrated.
 DEMO_HELDOUT_FIRST := $(shell echo $$((50 - $(DEMO_HELDOUT))))
 DEMO_ENC        = --image-encoder vit_micro_patch16_224 --image-weights $(DEMO)/encoders/mae.safetensors \
@@ -112,7 +114,7 @@ demo:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
 	@test "$(DEMO_PLAN)" = 0 || { \
-	 gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
+	 gpu=$(DEMO_GPU); \
 	 echo "== make demo: $(DEMO_WORKERS) recording workers, $(DEMO_EVAL_ENVS) evaluation environments, training" \
 	      "on $$([ $$gpu = 1 ] && echo the GPU || echo the CPU); roughly" \
 	      "$$(( 60 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 20 / $(DEMO_CORES) )) minutes" \
@@ -207,7 +209,7 @@ language_eval      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --su
                      --score-tasks $(LANGUAGE_TASKS) --resume
 
 demo-language:
-	@gpu=$$($(PYTHON) -c "import torch; print(int(torch.cuda.is_available()))" 2>/dev/null || echo 0); \
+	@gpu=$(DEMO_GPU); \
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
 	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 166) / $(DEMO_CORES) + ($$gpu ? 12 : 71) + 60 / $(DEMO_CORES) )) minutes" \
 	      "(about $$(( $(LANGUAGE_CLEAN) ? 220 : 185 )) on 2 CPU cores; demo-language-probe about 300 / cores more)"
