@@ -10,7 +10,7 @@ EVAL_OUT ?= $(RUN)/eval
 PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-robustness demo-ablation \
+.PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-data demo-robustness demo-ablation \
         demo-lerobot demo-language demo-language-probe bench gpu-check
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
@@ -110,15 +110,11 @@ demo_eval       = $(WORLDDIT) eval $(1)/checkpoints/last --suite $(DEMO_SUITE) -
 DEMO_HELDOUT_INITS = --first-init $(DEMO_HELDOUT_FIRST) --episodes-per-task $(DEMO_HELDOUT)
 DEMO_SEEN_INITS    = --first-init 0 --episodes-per-task $(DEMO_SEEN)
 
-demo:
+# Steps 1-3 of `make demo` alone: the recordings, the encoders and the caches that `demo` and `demo-ablation`
+# train on.
+demo-data:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
-	@test "$(DEMO_PLAN)" = 0 || { \
-	 gpu=$(DEMO_GPU); \
-	 echo "== make demo: $(DEMO_WORKERS) recording workers, $(DEMO_EVAL_ENVS) evaluation environments, training" \
-	      "on $$([ $$gpu = 1 ] && echo the GPU || echo the CPU); roughly" \
-	      "$$(( 60 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 20 / $(DEMO_CORES) )) minutes" \
-	      "(about 90 on 2 CPU cores: rendering scales with the cores, training with the GPU)"; }
 	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations: $(DEMO_SETS) (noise $(DEMO_NOISE); init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(if $(filter 1,$(DEMO_CLEAN)),$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
 	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --out $(DEMO)/raw_clean)
@@ -134,6 +130,15 @@ demo:
 	@echo "== 3/6 stage one: cache"
 	for set in $(DEMO_SETS); do $(WORLDDIT) cache $(DEMO)/raw_$$set --suite $(DEMO_SUITE) \
 	    --out $(DEMO)/cache_$$set $(DEMO_ENC) --val-fraction 0.05 --overwrite $(DEMO_CACHE_FLAGS) || exit 1; done
+
+demo:
+	@test "$(DEMO_PLAN)" = 0 || { \
+	 gpu=$(DEMO_GPU); \
+	 echo "== make demo: $(DEMO_WORKERS) recording workers, $(DEMO_EVAL_ENVS) evaluation environments, training" \
+	      "on $$([ $$gpu = 1 ] && echo the GPU || echo the CPU); roughly" \
+	      "$$(( 60 / $(DEMO_CORES) + ($$gpu ? 10 : 50) + 20 / $(DEMO_CORES) )) minutes" \
+	      "(about 90 on 2 CPU cores: rendering scales with the cores, training with the GPU)"; }
+	$(MAKE) --no-print-directory demo-data
 	@echo "== 4/6 stage two: train"
 	$(DEMO_TRAIN) --out $(DEMO)/run --seed $(DEMO_SEED) $(if $(DEMO_OBJECTIVE),--objective $(DEMO_OBJECTIVE))
 	@echo "== 5/6 stage three: held-out init states $(DEMO_HELDOUT_FIRST)..49"
@@ -150,15 +155,16 @@ demo-robustness:
 	    --tasks $(DEMO_TASK) --num-envs $(DEMO_EVAL_ENVS) --first-init $(DEMO_HELDOUT_FIRST) \
 	    --episodes-per-task $(DEMO_HELDOUT) --resume --out $(DEMO)/robust_$$p || exit 1; done
 
-# After `make demo`: the world objective's ablation on its caches. Each objective (the default, and action-only:
-# the RGB loss weighted 0, its tokens and head built but not trained) trained with every seed of ABLATION_SEEDS
-# and evaluated like the demo's run, in $(DEMO)/ablation/OBJECTIVE-seedS/; then `worlddit compare-seeds` on the
-# held-out and the demonstrated init states (docs/DEMO_RESULTS.md). Six trainings: about 5 hours on 2 CPU cores,
-# about 1.5 on a GPU node. Every run resumes.
+# After `make demo-data` (or `make demo`): the world objective's ablation on the demo's caches. For every seed of
+# ABLATION_SEEDS, both objectives (the default, and action-only: the RGB loss weighted 0, its tokens and head built
+# but not trained) trained and evaluated like the demo's run, in $(DEMO)/ablation/OBJECTIVE-seedS/, so that an
+# interrupted ablation leaves matched pairs; then `worlddit compare-seeds` on the held-out and the demonstrated init
+# states (docs/DEMO_RESULTS.md). Six trainings: about 5 hours on 2 CPU cores, about 1.5 on a GPU node. Every run
+# resumes.
 ABLATION_SEEDS  ?= 0 1 2
 ABLATION        = $(DEMO)/ablation
 demo-ablation:
-	for objective in world action-only; do for seed in $(ABLATION_SEEDS); do run=$(ABLATION)/$$objective-seed$$seed; \
+	for seed in $(ABLATION_SEEDS); do for objective in world action-only; do run=$(ABLATION)/$$objective-seed$$seed; \
 	    $(DEMO_TRAIN) --out $$run --seed $$seed --objective $$objective && \
 	    $(call demo_eval,$$run) $(DEMO_HELDOUT_INITS) --out $$run/eval_heldout && \
 	    $(call demo_eval,$$run) $(DEMO_SEEN_INITS) --out $$run/eval_seen || exit 1; done; done
