@@ -217,8 +217,8 @@ language_eval      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --su
 demo-language:
 	@gpu=$(DEMO_GPU); \
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
-	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 166) / $(DEMO_CORES) + ($$gpu ? 12 : 71) + 60 / $(DEMO_CORES) )) minutes" \
-	      "(about $$(( $(LANGUAGE_CLEAN) ? 220 : 185 )) on 2 CPU cores; demo-language-probe about 240 / cores more)"
+	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 166) / $(DEMO_CORES) + ($$gpu ? 12 : 62) + 60 / $(DEMO_CORES) )) minutes" \
+	      "(about $$(( $(LANGUAGE_CLEAN) ? 210 : 175 )) on 2 CPU cores; demo-language-probe about 240 / cores more)"
 	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN) \
 	    DEMO_PLAN=0
 
