@@ -142,15 +142,32 @@ def test_the_sum_reduction_scales_each_term_by_its_elements_per_sample():
 
 
 def manual_shares(trainer: Trainer, batch: dict, seed: int) -> dict[str, float]:
-    """The shares from two separate backward passes into .grad."""
-    grads, net = {}, trainer.policy.config
+    """The shares from two separate backward passes into .grad: of the gradient, and of AdamW's scaled
+    gradient on the weights both terms reach (a weight a term does not reach keeps .grad None)."""
+    grads, reached, net = {}, {}, trainer.policy.config
+    params = list(trainer.policy.parameters())
     for name, w in (("action", net.w_action), ("rgb", net.w_rgb)):
         trainer.policy.zero_grad()
         (w * trainer.policy.compute_loss(batch, torch.Generator().manual_seed(seed))[f"loss_{name}"]).backward()
-        grads[name] = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).flatten()
-                                 for p in trainer.policy.parameters()])
-    total = grads["action"] + grads["rgb"]
-    return {f"grad_share_{k}": (g @ total / total.square().sum()).item() for k, g in grads.items()}
+        grads[name] = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).flatten() for p in params])
+        reached[name] = [p.grad is not None for p in params]
+    shares = {}
+    for prefix, scale, keep in (("grad_share_", 1.0, torch.ones_like(grads["action"], dtype=torch.bool)),
+                                ("step_share_", *adamw_scale_and_both(trainer, params, reached))):
+        scaled = {k: (g * scale)[keep] for k, g in grads.items()}
+        total = scaled["action"] + scaled["rgb"]
+        shares |= {f"{prefix}{k}": (g @ total / total.square().sum()).item() for k, g in scaled.items()}
+    return shares
+
+
+def adamw_scale_and_both(trainer: Trainer, params: list, reached: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """AdamW's 1 / (sqrt(v / (1 - beta2^t)) + eps) per weight, and the mask of weights both terms reach."""
+    (beta2, eps), scales, both = (trainer.cfg.betas[1], 1e-8), [], []
+    for i, p in enumerate(params):
+        state = trainer.optimizer.state[p]
+        scales.append((1 / ((state["exp_avg_sq"] / (1 - beta2 ** state["step"].item())).sqrt() + eps)).flatten())
+        both.append(torch.full((p.numel(),), reached["action"][i] and reached["rgb"][i]))
+    return torch.cat(scales), torch.cat(both)
 
 
 @pytest.mark.parametrize("reduction", ["mean", "sum"])
@@ -166,14 +183,18 @@ def test_gradient_shares_are_logged_and_leave_training_alone(cache_dir, tmp_path
     assert len(rows) == 3
     for row in rows:
         assert row["grad_share_action"] + row["grad_share_rgb"] == pytest.approx(1, abs=1e-4)
+    assert "step_share_rgb" not in rows[0]  # logged before the first step: AdamW has no second moments yet
+    for row in rows[1:]:
+        assert row["step_share_action"] + row["step_share_rgb"] == pytest.approx(1, abs=1e-4)
 
     trainer = Trainer(tiny(cache_dir, tmp_path / "probe", loss_reduction=reduction))
     randomized(trainer.policy.net)  # shared weights, so the terms' gradients overlap
-    batch = trainer._to_device(next(micro_batches(trainer.order, 0, 0)))
+    trainer.train_step(micro_batches(trainer.order, 0, 0))  # AdamW now holds second moments
+    batch = trainer._to_device(next(micro_batches(trainer.order, 0, 1)))
     shares = trainer.gradient_shares(batch, torch.Generator().manual_seed(3))
     expected = manual_shares(trainer, batch, 3)
     assert shares == pytest.approx(expected, rel=1e-4, abs=1e-6)
-    assert 0 < shares["grad_share_rgb"] < 1
+    assert 0 < shares["grad_share_rgb"] < 1 and 0 < shares["step_share_rgb"] < 1
 
 
 # ---- train/eval context parity ---------------------------------------------------------------------------

@@ -43,6 +43,13 @@ TRAIN_CONFIG = "train_config.json"  # the run's settings, in its folder
 VAL_STREAM = 1  # noise stream of validation batches (training uses 0)
 
 
+def shares_of(flat: dict[str, torch.Tensor], prefix: str) -> dict[str, float]:
+    """Each vector's share of their sum: <g_name, g> / |g|^2, keyed prefix + name."""
+    total = sum(flat.values())
+    norm = total.square().sum().clamp_min(1e-30)
+    return {f"{prefix}{name}": (g @ total / norm).item() for name, g in flat.items()}
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig):
         self.dist = Dist.from_env()
@@ -220,20 +227,40 @@ class Trainer:
 
     def gradient_shares(self, batch: dict, generator: torch.Generator) -> dict[str, float]:
         """Each weighted loss term's share of the gradient on one micro-batch: <g_term, g> / |g|^2 (the shares
-        sum to 1; a negative one pulls against the other term). Extra backward passes on this rank only, and
-        outside DDP, so training's gradients and noise are untouched."""
+        sum to 1; a negative one pulls against the other term). Once AdamW holds second moments, also its share
+        of the step on the weights both terms reach (`step_share_*`): the same over AdamW's scaled gradients
+        g / (sqrt(v_hat) + eps), because AdamW sizes each weight's step by that weight's own gradient scale, so
+        a term small in the raw gradient can still steer weights the other term barely moves. Extra backward
+        passes on this rank only, and outside DDP, so training's gradients and noise are untouched."""
         params = [p for p in self.policy.parameters() if p.requires_grad]
         with self._autocast():
             losses = self.policy.compute_loss(batch, generator)
         net = self.policy.config
         terms = {"action": net.w_action * losses["loss_action"], "rgb": net.w_rgb * losses["loss_rgb"]}
-        grads = {name: torch.autograd.grad(term, params, retain_graph=True, allow_unused=True,
-                                           materialize_grads=True) if term.requires_grad else None
-                 for name, term in terms.items()}
-        flat = {name: torch.cat([x.float().flatten() for x in g]) for name, g in grads.items() if g is not None}
-        total = sum(flat.values())
-        norm = total.square().sum().clamp_min(1e-30)
-        return {f"grad_share_{name}": (flat[name] @ total / norm).item() if name in flat else 0.0 for name in terms}
+        grads = {name: torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+                 for name, term in terms.items() if term.requires_grad}
+        flat = {name: torch.cat([(x if x is not None else torch.zeros_like(p)).float().flatten()
+                                 for x, p in zip(g, params)]) for name, g in grads.items()}
+        shares = {f"grad_share_{name}": 0.0 for name in terms} | shares_of(flat, "grad_share_")
+        scale = self._adamw_scale(params)
+        if scale is not None and len(grads) == len(terms):
+            both = torch.cat([torch.full((p.numel(),), all(g[i] is not None for g in grads.values()),
+                                         device=scale.device) for i, p in enumerate(params)])
+            shares |= shares_of({name: (f * scale)[both] for name, f in flat.items()}, "step_share_")
+        return shares
+
+    def _adamw_scale(self, params: list[nn.Parameter]) -> Optional[torch.Tensor]:
+        """AdamW's per-weight step scale 1 / (sqrt(v_hat) + eps), flat in the order of `params`; None before
+        its first step."""
+        group_of = {id(p): group for group in self.optimizer.param_groups for p in group["params"]}
+        scales = []
+        for p in params:
+            state, group = self.optimizer.state.get(p, {}), group_of[id(p)]
+            if "exp_avg_sq" not in state:
+                return None
+            v_hat = state["exp_avg_sq"].float() / (1 - group["betas"][1] ** float(state["step"]))
+            scales.append((1 / (v_hat.sqrt() + group["eps"])).flatten())
+        return torch.cat(scales)
 
     def train_step(self, batches) -> torch.Tensor:
         """One optimizer step over grad_accum micro-batches; returns [loss, loss_action, loss_rgb, grad_norm].
