@@ -242,11 +242,11 @@ class Trainer:
         flat = {name: torch.cat([(x if x is not None else torch.zeros_like(p)).float().flatten()
                                  for x, p in zip(g, params)]) for name, g in grads.items()}
         shares = {f"grad_share_{name}": 0.0 for name in terms} | shares_of(flat, "grad_share_")
-        scale = self._adamw_scale(params)
-        if scale is not None and len(grads) == len(terms):
-            both = torch.cat([torch.full((p.numel(),), all(g[i] is not None for g in grads.values()),
-                                         device=scale.device) for i, p in enumerate(params)])
-            shares |= shares_of({name: (f * scale)[both] for name, f in flat.items()}, "step_share_")
+        both = [i for i in range(len(params)) if all(g[i] is not None for g in grads.values())]
+        scale = self._adamw_scale([params[i] for i in both]) if both and len(grads) == len(terms) else None
+        if scale is not None:
+            shares |= shares_of({name: torch.cat([g[i].float().flatten() for i in both]) * scale
+                                 for name, g in grads.items()}, "step_share_")
         return shares
 
     def _adamw_scale(self, params: list[nn.Parameter]) -> Optional[torch.Tensor]:
