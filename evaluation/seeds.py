@@ -1,12 +1,12 @@
 """`worlddit compare-seeds A B`: the two arms of an ablation (two training configurations), each trained with
 several seeds and evaluated on the same episodes, compared as docs/DEMO_RESULTS.md claims differences.
 
-One run of a configuration is one sample of its training seed, which alone moves a 10-episode rate by up to 4/10,
-so an arm is its seeds' runs: their episodes pooled (the rate, its Wilson interval, Newcombe's interval of the
-difference, Fisher's exact test) and the spread of its seeds' rates, which a pooled count hides. A difference is
-claimed only where both say so: the pooled interval excludes 0 and the two arms' ranges of seed rates do not
-overlap, which needs MIN_SEEDS runs per arm (one run has no spread to compare). Each run's last validation
-action loss (its metrics.jsonl) is shown beside its rate.
+One run of a configuration is one sample of its training seed, which alone can move a 10-episode rate from nearly
+none to nearly all (docs/DEMO_RESULTS.md), so an arm is its seeds' runs: their episodes pooled (the rate, its
+Wilson interval, Newcombe's interval of the difference, Fisher's exact test) and the spread of its seeds' rates,
+which a pooled count hides. A difference is claimed only where both say so: the pooled interval excludes 0 and
+the two arms' ranges of seed rates do not overlap, which needs MIN_SEEDS runs per arm (one run has no spread to
+compare). Each run's last validation action loss (its metrics.jsonl) is shown beside its rate.
 """
 
 from __future__ import annotations
