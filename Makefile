@@ -11,7 +11,7 @@ PRETRAIN_CKPT ?= runs/libero_90/checkpoints/last
 export MUJOCO_GL ?= egl
 
 .PHONY: install test lint cache inspect train pretrain finetune eval params demo demo-data demo-robustness demo-ablation \
-        demo-lerobot demo-language demo-language-probe bench gpu-check
+        demo-lerobot demo-language demo-language-probe demo-language-ablation bench gpu-check
 
 # robosuite and LIBERO pull in opencv-python beside opencv-python-headless; both install into cv2/, so keep
 # exactly one (headless) to know which cv2 runs.
@@ -215,7 +215,10 @@ LANGUAGE_DEMO      ?= demo_language_out
 LANGUAGE_TASKS     ?= 1,4,8
 LANGUAGE_CLEAN     ?= 0
 LANGUAGE_UNRELATED ?= pick up the alphabet soup and place it in the basket
+LANGUAGE_ABLATION_SEEDS ?= 0 1
 comma := ,
+# `make demo`'s variables that make it the language demo.
+language_demo_vars = DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN)
 # The policy's held-out init states in a suite ($(1)); the encoders named from $(LANGUAGE_DEMO) so that a policy
 # copied elsewhere with them (its checkpoint and encoders/) runs the probe (their checksums are checked).
 language_eval      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --suite $(1) \
@@ -228,8 +231,7 @@ demo-language:
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
 	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 166) / $(DEMO_CORES) + ($$gpu ? 12 : 62) + 60 / $(DEMO_CORES) )) minutes" \
 	      "(about $$(( $(LANGUAGE_CLEAN) ? 210 : 175 )) on 2 CPU cores; demo-language-probe about 240 / cores more)"
-	$(MAKE) demo DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN) \
-	    DEMO_PLAN=0
+	$(MAKE) demo $(language_demo_vars) DEMO_PLAN=0
 
 demo-language-probe:
 	for b in $(subst $(comma), ,$(LANGUAGE_TASKS)); do \
@@ -241,6 +243,13 @@ demo-language-probe:
 	    --out $(LANGUAGE_DEMO)/probe_unrelated
 	$(call language_eval,libero_goal_lan) --tasks $(LANGUAGE_TASKS) --out $(LANGUAGE_DEMO)/probe_paraphrased
 	@echo "language probe: $(LANGUAGE_DEMO)/probe_*/language_summary.json"
+
+# `make demo-ablation` on the language demo's data (recorded first where `make demo-language` has not): both
+# objectives for each of LANGUAGE_ABLATION_SEEDS, every run evaluated per task on the held-out and the demonstrated
+# init states, in $(LANGUAGE_DEMO)/ablation/. Four trainings and their 180 episodes: about 4.5 hours on 2 CPU cores,
+# and 1.5 more for the data.
+demo-language-ablation:
+	$(MAKE) demo-data demo-ablation $(language_demo_vars) ABLATION_SEEDS="$(LANGUAGE_ABLATION_SEEDS)"
 
 # BENCH_FRAMES=DIR: rendered LIBERO frames (`worlddit demo-frames`) for the cache format's compression figures.
 bench:

@@ -275,7 +275,7 @@ def test_dtype_auto_depends_on_the_device_type_alone(monkeypatch):
 
 
 MAKE_TARGETS = ("cache", "inspect", "train", "pretrain", "finetune", "eval", "params", "demo", "demo-robustness",
-                "demo-ablation", "demo-lerobot", "demo-language", "demo-language-probe")
+                "demo-ablation", "demo-lerobot", "demo-language", "demo-language-probe", "demo-language-ablation")
 
 
 def test_every_worlddit_line_of_the_makefile_names_a_command_and_options_the_cli_has():
