@@ -6,7 +6,10 @@ none to nearly all (docs/DEMO_RESULTS.md), so an arm is its seeds' runs: their e
 Wilson interval, Newcombe's interval of the difference, Fisher's exact test) and the spread of its seeds' rates,
 which a pooled count hides. A difference is claimed only where both say so: the pooled interval excludes 0 and
 the two arms' ranges of seed rates do not overlap, which needs MIN_SEEDS runs per arm (one run has no spread to
-compare). Each run's last validation action loss (its metrics.jsonl) is shown beside its rate.
+compare). Each run's last validation action loss (its metrics.jsonl) is shown beside its rate. The pooled interval
+counts episodes as independent, which they are not where seeds differ (ten of one policy are alike), so the seeds'
+own test is shown as well: an exact permutation test of the arms' mean seed rates, with the smallest p its seed
+counts allow.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from common.errors import ConfigError
 from common.files import read_json_object
 from evaluation.compare import load_result
 from evaluation.results import SETTINGS, format_rate
-from evaluation.stats import difference_interval, fisher_exact, wilson_interval
+from evaluation.stats import difference_interval, fisher_exact, permutation_test, wilson_interval
 from training.metrics_log import METRICS
 from training.trainer import TRAIN_CONFIG
 
@@ -89,6 +92,7 @@ def _last_val_action_loss(run: Optional[Path]) -> Optional[float]:
 
 def compare_arms(a: list[SeedRun], b: list[SeedRun]) -> dict:
     """Both arms pooled and their seed ranges; B - A with Newcombe's 95% interval and Fisher's p on the pools;
+    the permutation test of the seeds' rates (`seed_p`, and `seed_p_floor`, the least its seed counts allow);
     `beyond_noise` when the interval excludes 0 and the seed ranges, of MIN_SEEDS runs or more each, are apart."""
     pooled = [(sum(r.successes for r in arm), sum(r.episodes for r in arm)) for arm in (a, b)]
     ranges = [(min(r.rate for r in arm), max(r.rate for r in arm)) for arm in (a, b)]
@@ -96,9 +100,11 @@ def compare_arms(a: list[SeedRun], b: list[SeedRun]) -> dict:
     low, high = difference_interval(sa, na, sb, nb)
     apart = ranges[0][1] < ranges[1][0] or ranges[1][1] < ranges[0][0]
     enough = min(len(a), len(b)) >= MIN_SEEDS
+    seed_p, seed_p_floor = permutation_test([r.rate for r in a], [r.rate for r in b])
     return {"pooled": pooled, "seed_ranges": ranges, "difference": sb / nb - sa / na, "difference_95": (low, high),
             "p": fisher_exact(sa, na, sb, nb), "seed_ranges_apart": apart,
-            "enough_seeds": enough, "beyond_noise": enough and apart and (low > 0 or high < 0)}
+            "seed_p": seed_p, "seed_p_floor": seed_p_floor, "enough_seeds": enough,
+            "beyond_noise": enough and apart and (low > 0 or high < 0)}
 
 
 def format_arms(a: list[SeedRun], b: list[SeedRun], result: dict, name_a: str, name_b: str) -> str:
@@ -122,5 +128,7 @@ def format_arms(a: list[SeedRun], b: list[SeedRun], result: dict, name_a: str, n
               f"{100 * high:+.1f}, Fisher p = {result['p']:.3g}); "
               f"{'beyond noise' if result['beyond_noise'] else 'within noise'}: the seeds' rates span {spans}, "
               f"{'apart' if result['seed_ranges_apart'] else 'overlapping'}"
-              f"{'' if result['enough_seeds'] else f' (no claim below {MIN_SEEDS} seeds per arm)'}"]
+              f"{'' if result['enough_seeds'] else f' (no claim below {MIN_SEEDS} seeds per arm)'}",
+              f"seeds as the samples: permutation p = {result['seed_p']:.3g} on the mean seed rates "
+              f"({len(a)} against {len(b)} seeds: no p below {result['seed_p_floor']:.3g})"]
     return "\n".join(lines)

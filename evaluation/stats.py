@@ -1,12 +1,13 @@
 """How far a success rate measured on n episodes can be trusted: the Wilson score interval of a rate, Newcombe's
 interval of a difference of two rates, Fisher's exact test of two rates, McNemar's exact test of two evaluations
-of the same episodes, and Holm's correction over many tests.
+of the same episodes, an exact permutation test of two groups of runs, and Holm's correction over many tests.
 
 Pure Python (exact integer arithmetic for Fisher's test), so the evaluator needs no statistics package.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Optional
 
@@ -63,6 +64,29 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     n = only_a + only_b
     tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1))
     return min(1.0, 2 * tail / 2 ** n)
+
+
+def permutation_test(values_a: list[float], values_b: list[float]) -> tuple[float, float]:
+    """Two-sided exact permutation test of mean(values_b) - mean(values_a), each value one run (a training
+    seed's rate): under no difference every split of the pooled runs into groups of these sizes is equally likely,
+    and p is the share of splits whose difference is at least as far from 0 as the observed one. Also returns the
+    smallest p that any values could give with these group sizes (one split in C(n_a + n_b, n_a), two where the
+    groups are the same size and the mirror split is as extreme): a few seeds have so few splits that no result
+    can fall below ALPHA."""
+    if not values_a or not values_b:
+        raise ValueError("a permutation test needs at least one value per group")
+    pooled, n_a, n_b = [*values_a, *values_b], len(values_a), len(values_b)
+    total = sum(pooled)
+
+    def gap(group_a: tuple[float, ...]) -> float:
+        sum_a = sum(group_a)
+        return abs((total - sum_a) / n_b - sum_a / n_a)
+
+    observed = gap(tuple(values_a))
+    tolerance = 1e-12 * max(1.0, observed)  # the same split summed in another order is the same difference
+    splits = math.comb(n_a + n_b, n_a)
+    extreme = sum(gap(group) >= observed - tolerance for group in itertools.combinations(pooled, n_a))
+    return extreme / splits, min(1.0, (2 if n_a == n_b else 1) / splits)
 
 
 def holm(pvalues: list[float]) -> list[float]:

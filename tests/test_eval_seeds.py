@@ -75,6 +75,8 @@ def test_a_difference_is_claimed_only_beyond_the_seed_spread(tmp_path):
     output = CliRunner().invoke(app, ["compare-seeds", str(tmp_path / "action-only-seed*" / "eval_heldout"),
                                       str(tmp_path / "world-seed*" / "eval_heldout")]).output
     assert "B - A = +56.7 points pooled" in output and "beyond noise" in output and "apart" in output
+    assert apart["seed_p"] == pytest.approx(2 / 20) and apart["seed_p_floor"] == pytest.approx(2 / 20)
+    assert "permutation p = 0.1 on the mean seed rates (3 against 3 seeds: no p below 0.1)" in output
     assert " 24/30 " in output and "0.0500" in output  # the pooled row, a seed's last val action loss
 
 

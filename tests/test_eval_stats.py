@@ -13,7 +13,7 @@ from common.errors import ConfigError
 from evaluation.compare import compare, format_comparison, load_result
 from evaluation.results import EpisodeResult, ResultsLog, format_table, plan_episodes, summarize
 from evaluation.selection import format_report
-from evaluation.stats import difference_interval, fisher_exact, holm, mcnemar_exact, wilson_interval
+from evaluation.stats import difference_interval, fisher_exact, holm, mcnemar_exact, permutation_test, wilson_interval
 from test_eval_units import TASKS
 
 
@@ -46,6 +46,20 @@ def test_mcnemar_exact_known_values():
     assert mcnemar_exact(0, 5) == pytest.approx(0.0625) and mcnemar_exact(0, 5) > 0.05  # five of five: not enough
     with pytest.raises(ValueError, match="negative"):
         mcnemar_exact(-1, 3)
+
+
+def test_permutation_test_counts_the_splits_of_the_runs():
+    # 3 against 3 runs, fully apart: of the C(6, 3) = 20 splits only this one and its mirror are as far apart
+    assert permutation_test([0.2, 0.3, 0.2], [0.8, 0.9, 0.7]) == (pytest.approx(2 / 20), pytest.approx(2 / 20))
+    # 4 against 4, apart: 2 of 70; 3 against 4: the single most extreme of 35 splits
+    assert permutation_test([0.2, 0.3, 0.2, 0.25], [0.8, 0.9, 0.7, 0.75])[0] == pytest.approx(2 / 70)
+    assert permutation_test([0.1, 0.2, 0.3], [0.7, 0.8, 0.9, 1.0]) == (pytest.approx(1 / 35), pytest.approx(1 / 35))
+    # [0, 1] against [1, 0.5] (means 0.5 and 0.75): the 6 splits' gaps are 0.25 (four) and 0.75 (two), none nearer 0
+    assert permutation_test([0.0, 1.0], [1.0, 0.5])[0] == pytest.approx(1.0)
+    assert permutation_test([0.5, 0.5], [0.5, 0.5]) == (1.0, pytest.approx(2 / 6))  # no difference at all
+    assert permutation_test([1.0], [0.0]) == (1.0, 1.0)  # one run each: nothing to permute against
+    with pytest.raises(ValueError, match="at least one value"):
+        permutation_test([], [0.5])
 
 
 def test_newcombe_difference_interval_and_holm():
