@@ -7,7 +7,6 @@ Pure Python (exact integer arithmetic for Fisher's test), so the evaluator needs
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import Optional
 
@@ -75,17 +74,24 @@ def permutation_test(values_a: list[float], values_b: list[float]) -> tuple[floa
     can fall below ALPHA."""
     if not values_a or not values_b:
         raise ValueError("a permutation test needs at least one value per group")
-    pooled, n_a, n_b = [*values_a, *values_b], len(values_a), len(values_b)
-    total = sum(pooled)
+    n_a, n_b = len(values_a), len(values_b)
+    total = sum(values_a) + sum(values_b)
 
-    def gap(group_a: tuple[float, ...]) -> float:
-        sum_a = sum(group_a)
+    def gap(sum_a: float) -> float:
         return abs((total - sum_a) / n_b - sum_a / n_a)
 
-    observed = gap(tuple(values_a))
-    tolerance = 1e-12 * max(1.0, observed)  # the same split summed in another order is the same difference
+    # Splits counted by group A's sum rather than listed one by one: the rates of runs on the same episodes take
+    # few distinct values, so the count stays small however many seeds the arms hold.
+    splits_by_sum = [{0.0: 1}] + [{} for _ in range(n_a)]  # [k][sum of k values]: how many ways
+    for value in (*values_a, *values_b):
+        for k in range(n_a, 0, -1):
+            for partial, ways in splits_by_sum[k - 1].items():
+                key = round(partial + value, 9)  # the same sum reached in another order is the same split sum
+                splits_by_sum[k][key] = splits_by_sum[k].get(key, 0) + ways
+    observed = gap(sum(values_a))
+    tolerance = 1e-9 * max(1.0, observed)
     splits = math.comb(n_a + n_b, n_a)
-    extreme = sum(gap(group) >= observed - tolerance for group in itertools.combinations(pooled, n_a))
+    extreme = sum(ways for sum_a, ways in splits_by_sum[n_a].items() if gap(sum_a) >= observed - tolerance)
     return extreme / splits, min(1.0, (2 if n_a == n_b else 1) / splits)
 
 

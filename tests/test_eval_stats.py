@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 from typer.testing import CliRunner
@@ -58,6 +59,8 @@ def test_permutation_test_counts_the_splits_of_the_runs():
     assert permutation_test([0.0, 1.0], [1.0, 0.5])[0] == pytest.approx(1.0)
     assert permutation_test([0.5, 0.5], [0.5, 0.5]) == (1.0, pytest.approx(2 / 6))  # no difference at all
     assert permutation_test([1.0], [0.0]) == (1.0, 1.0)  # one run each: nothing to permute against
+    # 20 seeds per arm: C(40, 20) = 1.4e11 splits, counted by their sums, not listed
+    assert permutation_test([0.1] * 20, [0.9] * 20)[0] == pytest.approx(2 / math.comb(40, 20))
     with pytest.raises(ValueError, match="at least one value"):
         permutation_test([], [0.5])
 
