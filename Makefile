@@ -1,6 +1,8 @@
 # WorldDiT: one target per stage; every variable can be overridden (make cache SUITE=libero_10 RAW=...).
 PYTHON   ?= python
 WORLDDIT ?= worlddit
+# $(comma): a comma inside a function call, where a bare one separates the arguments.
+comma    := ,
 SUITE    ?= libero_90
 RAW      ?= data/libero/$(SUITE)
 CACHE    ?= cache/$(SUITE)
@@ -159,7 +161,7 @@ demo-robustness:
 # ABLATION_SEEDS, both objectives (the default, and action-only: the RGB loss weighted 0, its tokens and head built
 # but not trained) trained and evaluated like the demo's run, in $(DEMO)/ablation/OBJECTIVE-seedS/, so that an
 # interrupted ablation leaves matched pairs; then `worlddit compare-seeds` on the held-out and the demonstrated init
-# states (docs/DEMO_RESULTS.md). Without a GPU a seed's two trainings run side by side at one torch thread each,
+# states (docs/DEMO_RESULTS.md), over all the tasks and, where DEMO_TASK has several, on each. Without a GPU a seed's two trainings run side by side at one torch thread each,
 # which on 2 cores gives 1.4x the throughput of one at a time (the action-only one's progress goes to its log).
 # Six trainings: about 4 hours on 2 CPU cores, about 1.5 on a GPU node. Every run resumes.
 ABLATION_SEEDS  ?= 0 1 2
@@ -177,8 +179,9 @@ demo-ablation:
 	    { [ $$gpu = 0 ] || $(call ablation_train,$$objective); } && \
 	    $(call demo_eval,$$run) $(DEMO_HELDOUT_INITS) --out $$run/eval_heldout && \
 	    $(call demo_eval,$$run) $(DEMO_SEEN_INITS) --out $$run/eval_seen || exit 1; done; done
-	for inits in heldout seen; do $(WORLDDIT) compare-seeds "$(ABLATION)/world-seed*/eval_$$inits" \
-	    "$(ABLATION)/action-only-seed*/eval_$$inits" || exit 1; done
+	for inits in heldout seen; do for task in "" $(if $(findstring $(comma),$(DEMO_TASK)),$(subst $(comma), ,$(DEMO_TASK))); do \
+	    $(WORLDDIT) compare-seeds "$(ABLATION)/world-seed*/eval_$$inits" "$(ABLATION)/action-only-seed*/eval_$$inits" \
+	        $${task:+--task $$task} || exit 1; done; done
 
 # After `make demo`: its policy judged by a second evaluator, LeRobot's `lerobot-eval` through the plugin
 # (docs/LEROBOT.md; LEROBOT_VENV from integrations/lerobot/install.sh), on the same init states 0..N-1 with the
@@ -216,7 +219,6 @@ LANGUAGE_TASKS     ?= 1,4,8
 LANGUAGE_CLEAN     ?= 0
 LANGUAGE_UNRELATED ?= pick up the alphabet soup and place it in the basket
 LANGUAGE_ABLATION_SEEDS ?= 0 1
-comma := ,
 # `make demo`'s variables that make it the language demo.
 language_demo_vars = DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN)
 # The policy's held-out init states in a suite ($(1)); the encoders named from $(LANGUAGE_DEMO) so that a policy

@@ -479,13 +479,15 @@ def compare_seeds(
     arm_a: str = typer.Argument(..., help="A glob of arm A's eval folders, one per training seed (quote it), "
                                 "e.g. 'demo_out/ablation/world-seed*/eval_heldout'."),
     arm_b: str = typer.Argument(..., help="Arm B's, on the same episodes."),
+    task: Optional[int] = typer.Option(None, help="Count only this task's episodes (default: all the folders')."),
 ) -> None:
     """Two training configurations over several seeds each: per seed and pooled, B - A with its interval, and a
     difference claimed only beyond the spread between seeds."""
     from evaluation.seeds import compare_arms, format_arms, load_arm
 
-    a, b = load_arm(arm_a), load_arm(arm_b)
-    typer.echo(format_arms(a, b, compare_arms(a, b), arm_a, arm_b))
+    a, b = load_arm(arm_a, task), load_arm(arm_b, task)
+    only = "" if task is None else f" (task {task} only)"
+    typer.echo(format_arms(a, b, compare_arms(a, b), arm_a + only, arm_b + only))
 
 
 @app.command("select")

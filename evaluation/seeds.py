@@ -47,9 +47,10 @@ class SeedRun:
         return self.successes / self.episodes
 
 
-def load_arm(pattern: str) -> list[SeedRun]:
+def load_arm(pattern: str, task: Optional[int] = None) -> list[SeedRun]:
     """The eval folders a glob pattern matches (one per training seed), sorted; all of one suite and holding
-    the same finished episodes, so that their rates are of the same test."""
+    the same finished episodes, so that their rates are of the same test. With `task`, only that task's episodes
+    count (a multi-task policy's arms compared on one of its tasks)."""
     folders = sorted(Path(p) for p in glob.glob(pattern))
     if not folders:
         raise ConfigError(f"{pattern}: matches no eval folder")
@@ -59,9 +60,12 @@ def load_arm(pattern: str) -> list[SeedRun]:
         if outcomes is None or not summary["complete"] or summary["errors"]:
             raise ConfigError(f"{folder}: not a finished evaluation without errors (run `worlddit eval ... --resume`)")
         episodes[folder] = (summary["suite"], frozenset(outcomes))
+        counted = [success for (t, _), success in outcomes.items() if task is None or t == task]
+        if not counted:
+            raise ConfigError(f"{folder}: no episode of task {task} (it holds tasks "
+                              f"{', '.join(map(str, sorted({t for t, _ in outcomes})))})")
         run = _run_dir(folder)
-        runs.append(SeedRun(folder, _training_seed(run), summary["successes"], summary["episodes"],
-                            _last_val_action_loss(run)))
+        runs.append(SeedRun(folder, _training_seed(run), sum(counted), len(counted), _last_val_action_loss(run)))
     if len(set(episodes.values())) > 1:
         raise ConfigError(f"{pattern}: the folders hold different suites or episodes ({', '.join(map(str, folders))}); "
                          "an arm's seeds are evaluated on the same episodes")

@@ -18,16 +18,20 @@ from test_eval_units import TASKS
 
 
 def seed_run(root, arm, seed, successes, val_losses=(0.2, 0.05), first_init=40, episodes=10, finished=None):
-    """ROOT/ARM-seedS/: a run folder (its train_config.json and metrics.jsonl) and its eval_heldout folder, task
-    0's first `successes` episodes succeeding; `finished` episodes of the plan (all by default) have run."""
+    """ROOT/ARM-seedS/: a run folder (its train_config.json and metrics.jsonl) and its eval_heldout folder, the
+    first `successes` episodes of each task succeeding (an int: task 0 alone; a tuple: one count per task of
+    TASKS); `finished` episodes of the plan (all by default) have run."""
+    per_task = (successes,) if isinstance(successes, int) else successes
     run = root / f"{arm}-seed{seed}"
     (run / "checkpoints" / "last").mkdir(parents=True)
     (run / TRAIN_CONFIG).write_text(json.dumps({"seed": seed}))
     rows = [{"step": 500 * (i + 1), "val_loss_action": v, "val_loss": 2 * v} for i, v in enumerate(val_losses)]
     (run / METRICS).write_text("".join(json.dumps(row) + "\n" for row in [{"step": 10, "loss": 1.0}, *rows]))
-    plan = plan_episodes("libero_spatial", TASKS[:1], first_init=first_init, count=episodes)
-    results = [EpisodeResult("libero_spatial", e.task, e.task_name, e.init_index, k < successes, 100, 1.0)
-               for k, e in enumerate(plan)][:finished]
+    tasks = TASKS[:len(per_task)]
+    plan = plan_episodes("libero_spatial", tasks, first_init=first_init, count=episodes)
+    won = {t.index: n for t, n in zip(tasks, per_task)}
+    results = [EpisodeResult("libero_spatial", e.task, e.task_name, e.init_index,
+                             e.init_index - first_init < won[e.task], 100, 1.0) for e in plan][:finished]
     folder = run / "eval_heldout"
     folder.mkdir()
     log = ResultsLog(folder / RESULTS)
@@ -78,6 +82,25 @@ def test_a_difference_is_claimed_only_beyond_the_seed_spread(tmp_path):
     assert apart["seed_p"] == pytest.approx(2 / 20) and apart["seed_p_floor"] == pytest.approx(2 / 20)
     assert "permutation p = 0.1 on the mean seed rates (3 against 3 seeds: no p below 0.1)" in output
     assert " 24/30 " in output and "0.0500" in output  # the pooled row, a seed's last val action loss
+
+
+def test_a_multi_task_arm_is_compared_on_one_task(tmp_path):
+    """Two tasks of one policy: the arms differ on task 3 (apart) and not on task 0, which the pool of both
+    hides in part; a task the folders do not hold is refused."""
+    for seed, (world, action_only) in enumerate((((5, 9), (5, 2)), ((6, 8), (6, 3)))):
+        seed_run(tmp_path, "world", seed, world)
+        seed_run(tmp_path, "action-only", seed, action_only)
+    pattern = {a: str(tmp_path / f"{a}-seed*" / "eval_heldout") for a in ("world", "action-only")}
+    pooled, task0, task3 = (compare_arms(load_arm(pattern["action-only"], t), load_arm(pattern["world"], t))
+                            for t in (None, 0, 3))
+    assert pooled["pooled"] == [(16, 40), (28, 40)]
+    assert task0["pooled"] == [(11, 20), (11, 20)] and task0["difference"] == 0 and not task0["beyond_noise"]
+    assert task3["pooled"] == [(5, 20), (17, 20)] and task3["seed_ranges"] == [(0.2, 0.3), (0.8, 0.9)]
+    assert task3["beyond_noise"]
+    output = CliRunner().invoke(app, ["compare-seeds", pattern["action-only"], pattern["world"], "--task", "3"]).output
+    assert "B - A = +60.0 points pooled" in output and "(task 3 only)" in output
+    with pytest.raises(ConfigError, match="no episode of task 5 .it holds tasks 0, 3."):
+        load_arm(pattern["world"], 5)
 
 
 def test_one_seed_per_arm_claims_nothing(tmp_path):
