@@ -161,11 +161,14 @@ demo-robustness:
 # ABLATION_SEEDS, both objectives (the default, and action-only: the RGB loss weighted 0, its tokens and head built
 # but not trained) trained and evaluated like the demo's run, in $(DEMO)/ablation/OBJECTIVE-seedS/, so that an
 # interrupted ablation leaves matched pairs; then `worlddit compare-seeds` on the held-out and the demonstrated init
-# states (docs/DEMO_RESULTS.md), over all the tasks and, where DEMO_TASK has several, on each. Without a GPU a seed's two trainings run side by side at one torch thread each,
-# which on 2 cores gives 1.4x the throughput of one at a time (the action-only one's progress goes to its log).
+# states (docs/DEMO_RESULTS.md), over all the tasks and, where DEMO_TASK has several, on each. Without a GPU a
+# seed's two trainings run side by side at one torch thread each, which on 2 cores gives 1.4x the throughput of one
+# at a time (the action-only one's progress goes to its log).
 # Six trainings: about 4 hours on 2 CPU cores, about 1.5 on a GPU node. Every run resumes.
 ABLATION_SEEDS  ?= 0 1 2
 ABLATION        = $(DEMO)/ablation
+# DEMO_TASK's tasks as words where it lists several (each gets its own comparison), else nothing.
+ablation_tasks  = $(if $(findstring $(comma),$(DEMO_TASK)),$(subst $(comma), ,$(DEMO_TASK)))
 # One training of the ablation ($(1): its objective, or a shell expression for it) for the shell's $$seed.
 ablation_train  = $(DEMO_TRAIN) --out $(ABLATION)/$(1)-seed$$seed --seed $$seed --objective $(1)
 demo-ablation:
@@ -179,7 +182,7 @@ demo-ablation:
 	    { [ $$gpu = 0 ] || $(call ablation_train,$$objective); } && \
 	    $(call demo_eval,$$run) $(DEMO_HELDOUT_INITS) --out $$run/eval_heldout && \
 	    $(call demo_eval,$$run) $(DEMO_SEEN_INITS) --out $$run/eval_seen || exit 1; done; done
-	for inits in heldout seen; do for task in "" $(if $(findstring $(comma),$(DEMO_TASK)),$(subst $(comma), ,$(DEMO_TASK))); do \
+	for inits in heldout seen; do for task in "" $(ablation_tasks); do \
 	    $(WORLDDIT) compare-seeds "$(ABLATION)/world-seed*/eval_$$inits" "$(ABLATION)/action-only-seed*/eval_$$inits" \
 	        $${task:+--task $$task} || exit 1; done; done
 
