@@ -41,6 +41,11 @@ class SimulatorEnv:
 
         self._env = LiberoEnv(suite, task_index, render=True)
 
+    @property
+    def libero(self):
+        """The wrapped `simulator.LiberoEnv`, for privileged reads (object poses) by in-process diagnostics."""
+        return self._env
+
     def reset(self, init_index: int) -> Observation:
         obs = self._env.reset(init_index)
         self._warnings = self._instability_warnings()

@@ -1,0 +1,148 @@
+"""Where pick-and-place episodes leave their object: `python -m demos.placement --suite S --task T (--policy CKPT
+| --demos FILE)`.
+
+For a task whose BDDL goal is one On(object, target), each episode's end is reported as the object's position
+minus the target's (cm, world x / y / z) and the step and eef height at which the gripper last opened: what
+tells a placement that missed its target from one never attempted, and a bias common to the misses from scatter.
+A policy's episodes run in this process, one environment, with the evaluator's agent, instructions and
+per-episode sampler seeds; a batched `worlddit eval` rounds its floats differently and the closed loop can
+amplify that, so one episode's outcome may differ from an evaluation's. A recording's episodes are read from
+their saved MuJoCo states, each in init state 0's scene layout (the recording does not name its init states).
+One JSON line per episode on stdout, then a summary line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Iterator, Optional
+
+import h5py
+import numpy as np
+
+from demos.record import pick_and_place_objects, place_position
+from simulator.protocol import GRIPPER_CLOSE
+
+
+def object_offset_cm(env) -> list[float]:
+    """The goal's object minus its target (3,), world frame, in cm; `env` a `simulator.LiberoEnv`."""
+    obj, target = pick_and_place_objects(env)
+    return np.round(100 * (place_position(env, obj) - place_position(env, target)), 2).tolist()
+
+
+class ReleaseTracker:
+    """The last close -> open switch of the commanded gripper: (step, eef height in m), None before any."""
+
+    def __init__(self):
+        self.closed, self.release = False, None
+
+    def update(self, step: int, gripper_action: float, eef_z: float) -> None:
+        if gripper_action == GRIPPER_CLOSE:
+            self.closed = True
+        elif self.closed:
+            self.closed, self.release = False, {"step": step, "eef_z": round(float(eef_z), 4)}
+
+
+def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int], seed: int = 0,
+                      device: str = "auto", max_steps: Optional[int] = None) -> Iterator[dict]:
+    """Roll the checkpoint out from each init state (for the suite's step limit unless `max_steps`); one record
+    per episode."""
+    import torch
+
+    from common.devices import resolve_device
+    from evaluation.agent import Agent
+    from evaluation.results import Episode
+    from evaluation.runner import instructed_as_trained
+    from evaluation.workers import SimulatorEnv
+    from model.io import load_policy
+    from pipeline.encoders import load_encoders
+
+    device = resolve_device(device)
+    policy, meta = load_policy(checkpoint, device)
+    image_encoder, text_encoder = load_encoders(meta["encoders"], device,
+                                                meta["encoders"].get("compute_dtype", "auto"))
+    agent = Agent(policy, image_encoder, text_encoder, torch.device(device))
+    env = SimulatorEnv(suite, task)
+    try:
+        libero = env.libero
+        for init in inits:
+            info = libero.task
+            [episode] = instructed_as_trained([Episode(suite, task, info.name, info.language, init)], meta)
+            obs, success, release = env.reset(init), False, ReleaseTracker()
+            agent.start(0, episode.language, episode.seed(seed))
+            for step in range(max_steps or libero.max_steps):
+                agent.observe({0: obs})
+                [(action, _)] = agent.act([0]).values()
+                release.update(step, action[6], obs["ee"][2])
+                obs, success = env.step(action)
+                if success:
+                    break
+            yield {"init": init, "success": success, "steps": step + 1, "release": release.release,
+                   "offset_cm": object_offset_cm(libero)}
+    finally:
+        env.close()
+
+
+def demo_placements(path: Path, suite: str, task: int) -> Iterator[dict]:
+    """Each recorded demonstration's last state; one record per demonstration, in file order."""
+    from simulator import LiberoEnv
+
+    with LiberoEnv(suite, task, render=False) as env, h5py.File(path, "r") as f:
+        for name in sorted(f["data"], key=lambda n: int(n.split("_")[-1])):
+            demo = f["data"][name]
+            actions, eef = demo["actions"][:], demo["obs/ee_pos"][:]
+            release = ReleaseTracker()
+            for step, (action, position) in enumerate(zip(actions, eef)):
+                release.update(step, action[6], position[2])
+            env.observe(demo["states"][-1], 0)
+            yield {"demo": name, "success": bool(env.raw._check_success()), "steps": len(actions),
+                   "release": release.release, "offset_cm": object_offset_cm(env)}
+
+
+def summarize(records: list[dict]) -> dict:
+    """Episodes, successes, and over all and over the failures alone: the mean / std of the offsets (cm) and the
+    mean eef height at the release (m, over the episodes that released)."""
+    def stats(rows):
+        offsets = np.array([r["offset_cm"] for r in rows]).reshape(-1, 3)
+        if not len(offsets):
+            return None
+        heights = [r["release"]["eef_z"] for r in rows if r["release"]]
+        return {"n": len(offsets), "mean_cm": offsets.mean(0).round(2).tolist(),
+                "std_cm": offsets.std(0).round(2).tolist(),
+                "mean_xy_distance_cm": round(float(np.linalg.norm(offsets[:, :2], axis=1).mean()), 2),
+                "release_eef_z": round(float(np.mean(heights)), 4) if heights else None}
+    return {"episodes": len(records), "successes": sum(r["success"] for r in records), "all": stats(records),
+            "failures": stats([r for r in records if not r["success"]])}
+
+
+def _inits(text: str) -> list[int]:
+    """"0..5" or "0,2,7" -> init indices."""
+    if ".." in text:
+        first, last = (int(t) for t in text.split(".."))
+        return list(range(first, last + 1))
+    return [int(t) for t in text.split(",")]
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", required=True)
+    parser.add_argument("--task", type=int, required=True, help="task index within the suite")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--policy", type=Path, help="checkpoint folder (stage two's checkpoints/last)")
+    source.add_argument("--demos", type=Path, help="a recorded `<TASK_NAME>_demo.hdf5`")
+    parser.add_argument("--inits", default="0..4", help="init states of the policy's episodes: 0..4 or 0,2,7")
+    parser.add_argument("--seed", type=int, default=0, help="the evaluation's seed (`worlddit eval --seed`)")
+    parser.add_argument("--device", default="auto")
+    args = parser.parse_args(argv)
+    records = (policy_placements(args.policy, args.suite, args.task, _inits(args.inits), args.seed, args.device)
+               if args.policy else demo_placements(args.demos, args.suite, args.task))
+    kept = []
+    for record in records:
+        print(json.dumps(record), flush=True)
+        kept.append(record)
+    print(json.dumps({"summary": summarize(kept)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
