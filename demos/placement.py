@@ -2,8 +2,9 @@
 | --demos FILE)`.
 
 For a task whose BDDL goal is one On(object, target), each episode's end is reported as the object's position
-minus the target's (cm, world x / y / z) and the step and eef height at which the gripper last opened: what
-tells a placement that missed its target from one never attempted, and a bias common to the misses from scatter.
+minus the target's (cm, world x / y / z), and the step and eef height at which the gripper last opened (and how
+often it did): what tells a placement that missed its target from one never attempted, and a bias common to the
+misses from scatter.
 A policy's episodes run in this process, one environment, with the evaluator's agent, instructions and
 per-episode sampler seeds; a batched `worlddit eval` rounds its floats differently and the closed loop can
 amplify that, so one episode's outcome may differ from an evaluation's. A recording's episodes are read from
@@ -32,7 +33,8 @@ def object_offset_cm(env) -> list[float]:
 
 
 class ReleaseTracker:
-    """The last close -> open switch of the commanded gripper: (step, eef height in m), None before any."""
+    """The commanded gripper's close -> open switches: the last one's step and eef height (m) and how many there
+    were (a policy may let go, grasp at nothing and let go again); None before any."""
 
     def __init__(self):
         self.closed, self.release = False, None
@@ -41,7 +43,8 @@ class ReleaseTracker:
         if gripper_action == GRIPPER_CLOSE:
             self.closed = True
         elif self.closed:
-            self.closed, self.release = False, {"step": step, "eef_z": round(float(eef_z), 4)}
+            count = 1 + (self.release["count"] if self.release else 0)
+            self.closed, self.release = False, {"step": step, "eef_z": round(float(eef_z), 4), "count": count}
 
 
 def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int], seed: int = 0,

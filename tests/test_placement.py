@@ -22,7 +22,7 @@ def test_the_release_is_the_last_close_to_open_switch():
     for step, (gripper, z) in enumerate([(GRIPPER_CLOSE, 0.9), (GRIPPER_OPEN, 0.95), (GRIPPER_OPEN, 0.96),
                                          (GRIPPER_CLOSE, 0.97), (GRIPPER_OPEN, 0.98)], start=1):
         tracker.update(step, gripper, z)
-    assert tracker.release == {"step": 5, "eef_z": 0.98}
+    assert tracker.release == {"step": 5, "eef_z": 0.98, "count": 2}
 
 
 def test_summary_separates_the_failures():
