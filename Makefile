@@ -66,14 +66,18 @@ DEMO_EPISODES   ?= 40
 DEMO_CLEAN      ?= 1
 DEMO_NOISE      ?= 0.2
 DEMO_NOISE_SEEDS ?= 0
+# Tasks (comma-separated) recorded once more, with noise seed DEMO_EXTRA_SEED, into $(DEMO)/raw_extra and trained on
+# with the rest: their demonstrations doubled. Empty: none.
+DEMO_EXTRA_TASKS ?=
+DEMO_EXTRA_SEED ?= 1
 DEMO_FRAME_STRIDE ?= 4
 DEMO_MAE_STEPS  ?= 1200
 DEMO_MAE_SEED   ?= 0
 ifeq ($(DEMO_CLEAN),1)
-DEMO_SETS       = clean $(foreach s,$(DEMO_NOISE_SEEDS),noise$(s))
+DEMO_SETS       = clean $(foreach s,$(DEMO_NOISE_SEEDS),noise$(s)) $(if $(DEMO_EXTRA_TASKS),extra)
 DEMO_MAE_FRAMES = $(DEMO)/raw_clean
 else
-DEMO_SETS       = $(foreach s,$(DEMO_NOISE_SEEDS),noise$(s))
+DEMO_SETS       = $(foreach s,$(DEMO_NOISE_SEEDS),noise$(s)) $(if $(DEMO_EXTRA_TASKS),extra)
 DEMO_MAE_FRAMES = $(DEMO)/frames
 endif
 # Training length and batch: empty keeps the `demo` training preset's (training/config.py), the one place they are set.
@@ -117,12 +121,17 @@ DEMO_SEEN_INITS    = --first-init 0 --episodes-per-task $(DEMO_SEEN)
 demo-data:
 	@test $(DEMO_EPISODES) -le $(DEMO_HELDOUT_FIRST) || \
 	    { echo "DEMO_EPISODES + DEMO_HELDOUT must be <= 50 (init states per task)"; exit 2; }
+	$(if $(and $(DEMO_EXTRA_TASKS),$(filter $(DEMO_EXTRA_SEED),$(DEMO_NOISE_SEEDS))),@echo "DEMO_EXTRA_SEED \
+	    $(DEMO_EXTRA_SEED) is one of DEMO_NOISE_SEEDS: it would record the same demonstrations again"; exit 2)
 	@echo "== 1/6 record $(DEMO_EPISODES) scripted demonstrations: $(DEMO_SETS) (noise $(DEMO_NOISE); init states 0..$$(($(DEMO_EPISODES)-1)))"
 	$(if $(filter 1,$(DEMO_CLEAN)),$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
 	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --out $(DEMO)/raw_clean)
 	for seed in $(DEMO_NOISE_SEEDS); do $(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
 	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --noise $(DEMO_NOISE) --seed $$seed --out $(DEMO)/raw_noise$$seed \
 	    || exit 1; done
+	$(if $(DEMO_EXTRA_TASKS),$(WORLDDIT) demo-data --suite $(DEMO_SUITE) --tasks $(DEMO_EXTRA_TASKS) \
+	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --noise $(DEMO_NOISE) --seed $(DEMO_EXTRA_SEED) \
+	    --out $(DEMO)/raw_extra)
 	$(if $(filter 1,$(DEMO_CLEAN)),,$(WORLDDIT) demo-frames --suite $(DEMO_SUITE) --tasks $(DEMO_TASK) \
 	    --episodes $(DEMO_EPISODES) --workers $(DEMO_WORKERS) --stride $(DEMO_FRAME_STRIDE) --out $(DEMO)/frames)
 	@echo "== 2/6 TINY encoders (not the paper's): a 64-wide ViT pretrained as an MAE on clean frames, a random CLIP text tower"
@@ -220,9 +229,13 @@ demo-lerobot:
 LANGUAGE_DEMO      ?= demo_language_out
 LANGUAGE_TASKS     ?= 1,4,8
 LANGUAGE_CLEAN     ?= 0
+# The plate's demonstrations doubled (`make demo DEMO_EXTRA_TASKS`): with 40 the policy let go of the bowl about 3 cm
+# past the plate, whose goal allows 3 (docs/DEMO_RESULTS.md, "Where the plate's failures leave the bowl").
+LANGUAGE_EXTRA_TASKS ?= 8
 LANGUAGE_UNRELATED ?= pick up the alphabet soup and place it in the basket
 LANGUAGE_ABLATION_SEEDS ?= 0 1
-# `make demo`'s variables that make it the language demo.
+# `make demo`'s variables that make it the language demo, and the number of its tasks recorded twice.
+language_extra     = $(words $(subst $(comma), ,$(LANGUAGE_EXTRA_TASKS)))
 language_demo_vars = DEMO=$(LANGUAGE_DEMO) DEMO_SUITE=libero_goal DEMO_TASK=$(LANGUAGE_TASKS) DEMO_CLEAN=$(LANGUAGE_CLEAN)
 # The policy's held-out init states in a suite ($(1)); the encoders named from $(LANGUAGE_DEMO) so that a policy
 # copied elsewhere with them (its checkpoint and encoders/) runs the probe (their checksums are checked).
@@ -234,9 +247,11 @@ language_eval      = $(WORLDDIT) eval $(LANGUAGE_DEMO)/run/checkpoints/last --su
 demo-language:
 	@gpu=$(DEMO_GPU); \
 	 echo "== make demo-language: libero_goal tasks $(LANGUAGE_TASKS), one policy, in $(LANGUAGE_DEMO)/; roughly" \
-	      "$$(( ($(LANGUAGE_CLEAN) ? 240 : 166) / $(DEMO_CORES) + ($$gpu ? 12 : 62) + 60 / $(DEMO_CORES) )) minutes" \
-	      "(about $$(( $(LANGUAGE_CLEAN) ? 210 : 175 )) on 2 CPU cores; demo-language-probe about 240 / cores more)"
-	$(MAKE) demo $(language_demo_vars) DEMO_PLAN=0
+	      "$$(( (($(LANGUAGE_CLEAN) ? 240 : 166) + 25 * $(language_extra)) / $(DEMO_CORES) + ($$gpu ? 12 : 62) \
+	            + 60 / $(DEMO_CORES) )) minutes" \
+	      "(about $$(( ($(LANGUAGE_CLEAN) ? 210 : 175) + 13 * $(language_extra) )) on 2 CPU cores;" \
+	      "demo-language-probe about 240 / cores more)"
+	$(MAKE) demo $(language_demo_vars) DEMO_EXTRA_TASKS=$(LANGUAGE_EXTRA_TASKS) DEMO_PLAN=0
 
 demo-language-probe:
 	for b in $(subst $(comma), ,$(LANGUAGE_TASKS)); do \
