@@ -48,9 +48,11 @@ class ReleaseTracker:
 
 
 def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int], seed: int = 0,
-                      device: str = "auto", max_steps: Optional[int] = None) -> Iterator[dict]:
+                      device: str = "auto", max_steps: Optional[int] = None, image_weights: Optional[Path] = None,
+                      text_encoder: Optional[str] = None) -> Iterator[dict]:
     """Roll the checkpoint out from each init state (for the suite's step limit unless `max_steps`); one record
-    per episode."""
+    per episode. `image_weights` / `text_encoder` stand in for encoder files that have moved, as in `worlddit
+    eval`."""
     import torch
 
     from common.devices import resolve_device
@@ -63,14 +65,14 @@ def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int],
 
     device = resolve_device(device)
     policy, meta = load_policy(checkpoint, device)
-    image_encoder, text_encoder = load_encoders(meta["encoders"], device,
-                                                meta["encoders"].get("compute_dtype", "auto"))
+    image_encoder, text_encoder = load_encoders(meta["encoders"], device, meta["encoders"].get("compute_dtype", "auto"),
+                                                image_weights, text_encoder)
     agent = Agent(policy, image_encoder, text_encoder, torch.device(device))
     env = SimulatorEnv(suite, task)
     try:
         libero = env.libero
+        info = libero.task
         for init in inits:
-            info = libero.task
             [episode] = instructed_as_trained([Episode(suite, task, info.name, info.language, init)], meta)
             obs, success, release = env.reset(init), False, ReleaseTracker()
             agent.start(0, episode.language, episode.seed(seed))
@@ -88,7 +90,7 @@ def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int],
 
 
 def demo_placements(path: Path, suite: str, task: int) -> Iterator[dict]:
-    """Each recorded demonstration's last state; one record per demonstration, in file order."""
+    """Each recorded demonstration's last state; one record per demonstration, in demo order."""
     from simulator import LiberoEnv
 
     with LiberoEnv(suite, task, render=False) as env, h5py.File(path, "r") as f:
@@ -137,8 +139,11 @@ def main(argv: Optional[list[str]] = None) -> None:
     parser.add_argument("--inits", default="0..4", help="init states of the policy's episodes: 0..4 or 0,2,7")
     parser.add_argument("--seed", type=int, default=0, help="the evaluation's seed (`worlddit eval --seed`)")
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--image-weights", type=Path, help="the policy's MAE weights, where they have moved")
+    parser.add_argument("--text-encoder", help="the policy's text encoder folder, where it has moved")
     args = parser.parse_args(argv)
-    records = (policy_placements(args.policy, args.suite, args.task, _inits(args.inits), args.seed, args.device)
+    records = (policy_placements(args.policy, args.suite, args.task, _inits(args.inits), args.seed, args.device,
+                                 image_weights=args.image_weights, text_encoder=args.text_encoder)
                if args.policy else demo_placements(args.demos, args.suite, args.task))
     kept = []
     for record in records:
