@@ -58,15 +58,12 @@ def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int],
     from common.devices import resolve_device
     from evaluation.agent import Agent
     from evaluation.results import Episode
-    from evaluation.runner import instructed_as_trained
+    from evaluation.runner import instructed_as_trained, load_checkpoint_and_encoders
     from evaluation.workers import SimulatorEnv
-    from model.io import load_policy
-    from pipeline.encoders import load_encoders
 
     device = resolve_device(device)
-    policy, meta = load_policy(checkpoint, device)
-    image_encoder, text_encoder = load_encoders(meta["encoders"], device, meta["encoders"].get("compute_dtype", "auto"),
-                                                image_weights, text_encoder)
+    policy, meta, image_encoder, text_encoder = load_checkpoint_and_encoders(checkpoint, device, image_weights,
+                                                                             text_encoder)
     agent = Agent(policy, image_encoder, text_encoder, torch.device(device))
     env = SimulatorEnv(suite, task)
     try:

@@ -160,10 +160,25 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
     report.flush()
 
 
+def load_checkpoint_and_encoders(checkpoint: Path, device, image_weights: Optional[Path] = None,
+                                 text_encoder: Optional[str] = None):
+    """(policy, meta, image encoder, text encoder) of a stage-two checkpoint; `image_weights` / `text_encoder`
+    stand in for encoder files that have moved (their recorded checksums still decide)."""
+    from pipeline.encoders import load_encoders
+
+    policy, meta = load_policy(checkpoint, device)
+    if "encoders" not in meta:
+        raise ConfigError(f"{checkpoint}: its config.json names no frozen encoders ('encoders'), so the "
+                          f"image/text features it was trained on cannot be rebuilt; save it with stage two")
+    # The compute dtype the cache was encoded with, so live tokens match the training features.
+    image, text = load_encoders(meta["encoders"], device, meta["encoders"].get("compute_dtype", "auto"),
+                                image_weights, text_encoder)
+    return policy, meta, image, text
+
+
 def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Optional[dict]:
     """Evaluate a checkpoint (this job's shard of the plan); returns the summary on rank 0 (None on other ranks)."""
     from common.devices import resolve_device
-    from pipeline.encoders import load_encoders
 
     dist = Dist.from_env()
     rank, world_size = dist.rank, dist.world
@@ -184,14 +199,8 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
 
     device = resolve_device(config.device)  # this rank's GPU under torchrun
     if todo:
-        policy, meta = load_policy(config.checkpoint, device)
-        if "encoders" not in meta:
-            raise ConfigError(f"{config.checkpoint}: its config.json names no frozen encoders ('encoders'), so the "
-                             f"image/text features it was trained on cannot be rebuilt; save it with stage two")
-        # The compute dtype the cache was encoded with, so live tokens match the training features.
-        image_encoder, text_encoder = load_encoders(meta["encoders"], device,
-                                                    meta["encoders"].get("compute_dtype", "auto"),
-                                                    config.image_weights, config.text_encoder)
+        policy, meta, image_encoder, text_encoder = load_checkpoint_and_encoders(
+            config.checkpoint, device, config.image_weights, config.text_encoder)
         probe = config.probe
         if probe is not None:  # the language probe: its text tokens, its goal-scoring environment and instruction
             text_encoder, env_factory = probe.text_encoder(text_encoder), probe.env_factory()
