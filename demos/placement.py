@@ -7,9 +7,10 @@ often it did): what tells a placement that missed its target from one never atte
 misses from scatter.
 A policy's episodes run in this process, one environment, with the evaluator's agent, instructions and
 per-episode sampler seeds; a batched `worlddit eval` rounds its floats differently and the closed loop can
-amplify that, so one episode's outcome may differ from an evaluation's. A recording's episodes are read from
-their saved MuJoCo states, each in init state 0's scene layout (the recording does not name its init states).
-One JSON line per episode on stdout, then a summary line.
+amplify that, so one episode's outcome may differ from an evaluation's; like the evaluator, it first refuses a
+simulator that does not reproduce LIBERO's init states. A recording's episodes are read, through the checked
+reader of LIBERO files, from their saved MuJoCo states, each in init state 0's scene layout (the recording does not
+name its init states). One JSON line per episode on stdout, then a summary line.
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ import json
 from pathlib import Path
 from typing import Iterator, Optional
 
-import h5py
 import numpy as np
 
+from common.errors import UserError
 from demos.record import pick_and_place_objects, place_position
 from simulator.protocol import GRIPPER_CLOSE
 
@@ -49,10 +50,10 @@ class ReleaseTracker:
 
 def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int], seed: int = 0,
                       device: str = "auto", max_steps: Optional[int] = None, image_weights: Optional[Path] = None,
-                      text_encoder: Optional[str] = None) -> Iterator[dict]:
+                      text_encoder: Optional[str] = None, allow_sim_drift: bool = False) -> Iterator[dict]:
     """Roll the checkpoint out from each init state (for the suite's step limit unless `max_steps`); one record
-    per episode. `image_weights` / `text_encoder` stand in for encoder files that have moved, as in `worlddit
-    eval`."""
+    per episode. `image_weights` / `text_encoder` stand in for encoder files that have moved, and
+    `allow_sim_drift` lets a drifted simulator run, as in `worlddit eval`."""
     import torch
 
     from common.devices import resolve_device
@@ -60,7 +61,9 @@ def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int],
     from evaluation.results import Episode
     from evaluation.runner import instructed_as_trained, load_checkpoint_and_encoders
     from evaluation.workers import SimulatorEnv
+    from simulator import fingerprint
 
+    fingerprint.precheck(suite, [task], allow_sim_drift)
     device = resolve_device(device)
     policy, meta, image_encoder, text_encoder = load_checkpoint_and_encoders(checkpoint, device, image_weights,
                                                                              text_encoder)
@@ -88,17 +91,23 @@ def policy_placements(checkpoint: Path, suite: str, task: int, inits: list[int],
 
 def demo_placements(path: Path, suite: str, task: int) -> Iterator[dict]:
     """Each recorded demonstration's last state; one record per demonstration, in demo order."""
+    from pipeline.sources.libero_hdf5 import LiberoFile, LiberoFormatError
     from simulator import LiberoEnv
 
-    with LiberoEnv(suite, task, render=False) as env, h5py.File(path, "r") as f:
-        for name in sorted(f["data"], key=lambda n: int(n.split("_")[-1])):
-            demo = f["data"][name]
-            actions, eef = demo["actions"][:], demo["obs/ee_pos"][:]
+    recording = LiberoFile(path)
+    with LiberoEnv(suite, task, render=False) as env:
+        state_size = len(env.sim_state())
+        for name in recording.demo_keys:
+            demo = recording.load(name, ("actions", "ee_states"))
             release = ReleaseTracker()
-            for step, (action, position) in enumerate(zip(actions, eef)):
-                release.update(step, action[6], position[2])
-            env.observe(demo["states"][-1], 0)
-            yield {"demo": name, "success": bool(env.raw._check_success()), "steps": len(actions),
+            for step, (action, ee) in enumerate(zip(demo.actions, demo.ee_states)):
+                release.update(step, action[6], ee[2])
+            state = recording.last_sim_state(name)
+            if len(state) != state_size:
+                raise LiberoFormatError(f"{path}: data/{name}/states: {len(state)} values, but {suite} task {task}'s "
+                                        f"scene has {state_size}: a recording of another task?")
+            env.observe(state, 0)
+            yield {"demo": name, "success": bool(env.raw._check_success()), "steps": len(demo.actions),
                    "release": release.release, "offset_cm": object_offset_cm(env)}
 
 
@@ -138,14 +147,20 @@ def main(argv: Optional[list[str]] = None) -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--image-weights", type=Path, help="the policy's MAE weights, where they have moved")
     parser.add_argument("--text-encoder", help="the policy's text encoder folder, where it has moved")
+    parser.add_argument("--allow-sim-drift", action="store_true",
+                        help="run a policy on a simulator that does not reproduce LIBERO's init states")
     args = parser.parse_args(argv)
     records = (policy_placements(args.policy, args.suite, args.task, _inits(args.inits), args.seed, args.device,
-                                 image_weights=args.image_weights, text_encoder=args.text_encoder)
+                                 image_weights=args.image_weights, text_encoder=args.text_encoder,
+                                 allow_sim_drift=args.allow_sim_drift)
                if args.policy else demo_placements(args.demos, args.suite, args.task))
     kept = []
-    for record in records:
-        print(json.dumps(record), flush=True)
-        kept.append(record)
+    try:
+        for record in records:
+            print(json.dumps(record), flush=True)
+            kept.append(record)
+    except UserError as e:
+        raise SystemExit(f"error: {e}") from None
     print(json.dumps({"summary": summarize(kept)}), flush=True)
 
 

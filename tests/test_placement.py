@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import h5py
 import numpy as np
 import pytest
 
+from common.errors import UserError
 from demos.expert import GraspPlan
 from demos.placement import ReleaseTracker, demo_placements, object_offset_cm, policy_placements, summarize
 from demos.record import action_noise_seed, rollout, write_task_file
+from pipeline.sources.libero_hdf5 import LiberoFile, LiberoFormatError
+from pipeline.synthetic import synthetic_demo, write_task
 from simulator import LiberoEnv
 from simulator.protocol import GRIPPER_CLOSE, GRIPPER_OPEN
 from test_eval_sim import checkpoint  # noqa: F401  (the tiny random checkpoint fixture)
@@ -36,6 +40,45 @@ def test_summary_separates_the_failures():
     assert summary["all"]["release_eef_z"] == 1.0
 
 
+def _states_replaced(path, states=None, link=None):
+    """demo_0's `states` rewritten as `states`, or as an external link to `link`."""
+    with h5py.File(path, "a") as f:
+        del f["data/demo_0/states"]
+        if link is None:
+            f["data/demo_0/states"] = states
+        else:
+            f["data/demo_0/states"] = h5py.ExternalLink(str(link), "/data/demo_0/states")
+
+
+def test_a_recordings_last_state_is_read_through_the_checked_reader(tmp_path):
+    demo = synthetic_demo(np.random.default_rng(0), 5, size=8)
+    path = write_task(tmp_path / "TASK_0_pick_thing_demo.hdf5", [demo], "pick up thing")
+    np.testing.assert_array_equal(LiberoFile(path).last_sim_state("demo_0"), demo.states[-1])
+    other = write_task(tmp_path / "other_demo.hdf5", [demo], "pick up thing")
+    for states, link, refusal in [(np.where(np.arange(5)[:, None] == 4, np.nan, demo.states), None, "NaN or inf"),
+                                  (demo.states[:4], None, r"expected \(5, state size\)"),
+                                  (demo.states.astype("S8"), None, "expected"),
+                                  (None, other, "external link")]:
+        _states_replaced(path, states, link)
+        with pytest.raises(LiberoFormatError, match=refusal):
+            LiberoFile(path).last_sim_state("demo_0")
+
+
+def test_a_policy_is_not_run_on_a_simulator_that_drifted(tmp_path, monkeypatch):
+    from simulator import fingerprint
+
+    asked = []
+
+    def refuse(suite, tasks, allow_drift, workers=1):
+        asked.append((suite, tasks, allow_drift))
+        raise fingerprint.SimulatorDriftError("libero_goal task 8 init state 0: akita_black_bowl_1 settles 6.2 cm")
+
+    monkeypatch.setattr(fingerprint, "precheck", refuse)
+    with pytest.raises(UserError, match="settles 6.2 cm"):  # before the (absent) checkpoint is opened
+        next(policy_placements(tmp_path / "no_checkpoint", "libero_goal", 8, [0]))
+    assert asked == [("libero_goal", [8], False)]
+
+
 @pytest.mark.sim
 def test_a_recordings_offsets_are_read_from_its_last_saved_state(tmp_path):
     """The bowl is moved 5 cm along x in the recording's last saved state only: the offset read back moves with
@@ -53,6 +96,9 @@ def test_a_recordings_offsets_are_read_from_its_last_saved_state(tmp_path):
     np.testing.assert_allclose(record["offset_cm"], [live[0] + 5.0, *live[1:]], atol=0.01)
     assert record["steps"] == 4 and not record["success"]
     assert record["release"] is None  # the expert is still hovering, gripper open
+    _states_replaced(path, states[:, :-1])  # a state of another scene's size
+    with pytest.raises(LiberoFormatError, match="a recording of another task"):
+        list(demo_placements(path, "libero_spatial", 0))
 
 
 @pytest.mark.sim

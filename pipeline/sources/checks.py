@@ -20,6 +20,7 @@ MAX_EPISODE_BYTES = 2 << 30  # one episode's arrays as kept in memory (both came
 MAX_EXPANSION = 2048  # bytes a stored byte may decode to (compression, unwritten HDF5 chunks), beyond ...
 EXPANSION_FLOOR = 64 << 20  # ... this many bytes, so that small arrays and files never count
 MAX_FPS = 10_000.0  # frames per second of a dataset
+MAX_SIM_STATE = 100_000  # values of one flattened MuJoCo state (a LIBERO scene's: about a hundred)
 
 VECTOR_DIMS = {"ee_states": 6, "gripper_states": 2, "joint_states": 7, "actions": 7}  # DemoArrays' (T, dim) arrays
 FRAME_ARRAYS = ("agentview_rgb", "eye_in_hand_rgb")  # DemoArrays' (T, H, W, 3) uint8 arrays

@@ -169,6 +169,29 @@ class LiberoFile:
                     raise LiberoFormatError(f"{where[name]}: read failed, file truncated or corrupt ({e})") from e
         return checks.demo(out, where, self._where(f"data/{demo}"))
 
+    def last_sim_state(self, demo: str) -> np.ndarray:
+        """(Dm,) float64: the demo's last flattened MuJoCo state (its `states` row, which the DemoArrays do not
+        hold), checked like the arrays: in this file, real numbers, one row per step, finite."""
+        where = self._where(f"data/{demo}/states")
+        with self._open(demo) as f:
+            _, length = self._declared(f, demo, ("actions",))
+            ds = _node(f, ("data", demo, "states"), self._error(""), h5py.Dataset)
+            try:
+                stored = ds.dtype
+            except TypeError as e:
+                raise LiberoFormatError(f"{where}: {e}") from e
+            if stored.kind not in "fiu" or len(ds.shape) != 2 or ds.shape[0] != length:
+                raise LiberoFormatError(f"{where}: {stored} {ds.shape}, expected ({length}, state size) real numbers")
+            checks.integer(ds.shape[1], f"{where}: state size", 1, checks.MAX_SIM_STATE)
+            checks.expansion(ds.size * stored.itemsize, ds.id.get_storage_size(), where)
+            try:
+                state = np.asarray(ds[length - 1], np.float64)
+            except OSError as e:
+                raise LiberoFormatError(f"{where}: read failed, file truncated or corrupt ({e})") from e
+        if not np.isfinite(state).all():
+            raise LiberoFormatError(f"{where}: the last state contains NaN or inf")
+        return state
+
     def _open(self, demo: str) -> h5py.File:
         try:
             return h5py.File(self.path, "r")
