@@ -3,6 +3,7 @@ frames files), and a loadable weights file."""
 
 from __future__ import annotations
 
+import h5py
 import numpy as np
 import pytest
 import timm
@@ -76,4 +77,15 @@ def test_a_frames_file_with_cameras_of_different_lengths_is_refused(tmp_path):
     write_frames_file(path, {"agentview_rgb": np.repeat(frame, 3, 0), "eye_in_hand_rgb": np.repeat(frame, 2, 0)},
                       image_convention="opengl", attrs={})
     with pytest.raises(LiberoFormatError, match="different lengths"):
+        read_frames_file(path)
+
+
+def test_a_frames_file_of_a_type_numpy_cannot_hold_is_refused(tmp_path):
+    frame = np.zeros((2, 8, 8, 3), np.uint8)
+    path = tmp_path / f"task{FRAMES_SUFFIX}"
+    write_frames_file(path, {k: frame for k in FRAME_KEYS}, image_convention="opengl", attrs={})
+    with h5py.File(path, "a") as f:  # an HDF5 time type: h5py has no numpy dtype for it
+        del f[FRAME_KEYS[0]]
+        h5py.h5d.create(f.id, FRAME_KEYS[0].encode(), h5py.h5t.UNIX_D32LE, h5py.h5s.create_simple(frame.shape))
+    with pytest.raises(LiberoFormatError, match="No NumPy equivalent"):
         read_frames_file(path)

@@ -40,11 +40,14 @@ def test_summary_separates_the_failures():
     assert summary["all"]["release_eef_z"] == 1.0
 
 
-def _states_replaced(path, states=None, link=None):
-    """demo_0's `states` rewritten as `states`, or as an external link to `link`."""
+def _states_replaced(path, states=None, link=None, time_shape=None):
+    """demo_0's `states` rewritten as `states`, as an external link to `link`, or as an HDF5 time type (no numpy
+    equivalent) of `time_shape`."""
     with h5py.File(path, "a") as f:
         del f["data/demo_0/states"]
-        if link is None:
+        if time_shape is not None:
+            h5py.h5d.create(f.id, b"data/demo_0/states", h5py.h5t.UNIX_D32LE, h5py.h5s.create_simple(time_shape))
+        elif link is None:
             f["data/demo_0/states"] = states
         else:
             f["data/demo_0/states"] = h5py.ExternalLink(str(link), "/data/demo_0/states")
@@ -62,6 +65,9 @@ def test_a_recordings_last_state_is_read_through_the_checked_reader(tmp_path):
         _states_replaced(path, states, link)
         with pytest.raises(LiberoFormatError, match=refusal):
             LiberoFile(path).last_sim_state("demo_0")
+    _states_replaced(path, time_shape=demo.states.shape)
+    with pytest.raises(LiberoFormatError, match="No NumPy equivalent"):
+        LiberoFile(path).last_sim_state("demo_0")
 
 
 def test_a_policy_is_not_run_on_a_simulator_that_drifted(tmp_path, monkeypatch):

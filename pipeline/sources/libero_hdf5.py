@@ -163,10 +163,7 @@ class LiberoFile:
             datasets, _ = self._declared(f, demo, tuple(ARRAY_PATHS))
             out = {}
             for name in wanted:
-                try:
-                    out[name] = datasets[name][()]
-                except OSError as e:
-                    raise LiberoFormatError(f"{where[name]}: read failed, file truncated or corrupt ({e})") from e
+                out[name] = _read(datasets[name], where[name])
         return checks.demo(out, where, self._where(f"data/{demo}"))
 
     def last_sim_state(self, demo: str) -> np.ndarray:
@@ -176,18 +173,12 @@ class LiberoFile:
         with self._open(demo) as f:
             _, length = self._declared(f, demo, ("actions",))
             ds = _node(f, ("data", demo, "states"), self._error(""), h5py.Dataset)
-            try:
-                stored = ds.dtype
-            except TypeError as e:
-                raise LiberoFormatError(f"{where}: {e}") from e
+            stored = _dtype(ds, where)
             if stored.kind not in "fiu" or len(ds.shape) != 2 or ds.shape[0] != length:
                 raise LiberoFormatError(f"{where}: {stored} {ds.shape}, expected ({length}, state size) real numbers")
             checks.integer(ds.shape[1], f"{where}: state size", 1, checks.MAX_SIM_STATE)
             checks.expansion(ds.size * stored.itemsize, ds.id.get_storage_size(), where)
-            try:
-                state = np.asarray(ds[length - 1], np.float64)
-            except OSError as e:
-                raise LiberoFormatError(f"{where}: read failed, file truncated or corrupt ({e})") from e
+            state = np.asarray(_read(ds, where, length - 1), np.float64)
         if not np.isfinite(state).all():
             raise LiberoFormatError(f"{where}: the last state contains NaN or inf")
         return state
@@ -210,16 +201,28 @@ class LiberoFile:
             ds = datasets[name] = _node(group, tuple(ARRAY_PATHS[name].split("/")), self._error(f"data/{demo}"),
                                         h5py.Dataset)
             where[name] = self._where(f"data/{demo}/{ARRAY_PATHS[name]}")
-            try:
-                stored = ds.dtype
-            except TypeError as e:  # an HDF5 type with no numpy equivalent
-                raise LiberoFormatError(f"{where[name]}: {e}") from e
-            checks.dtype(stored, name, where[name])
+            checks.dtype(_dtype(ds, where[name]), name, where[name])
             shapes[name] = ds.shape
         length = checks.declared(shapes, where, self._where(f"data/{demo}"))
         for name, ds in datasets.items():
             checks.expansion(ds.size * ds.dtype.itemsize, ds.id.get_storage_size(), where[name])
         return datasets, length
+
+
+def _dtype(ds: h5py.Dataset, where: str) -> np.dtype:
+    """The dataset's numpy dtype, refused where its HDF5 type has no numpy equivalent."""
+    try:
+        return ds.dtype
+    except TypeError as e:
+        raise LiberoFormatError(f"{where}: {e}") from e
+
+
+def _read(ds: h5py.Dataset, where: str, index=()) -> np.ndarray:
+    """ds[index] (all of it by default), a failed read refused as a truncated or corrupt file."""
+    try:
+        return ds[index]
+    except OSError as e:
+        raise LiberoFormatError(f"{where}: read failed, file truncated or corrupt ({e})") from e
 
 
 def _node(parent: h5py.Group, parts: tuple[str, ...], error, kind: type):
@@ -338,7 +341,8 @@ def read_frames_file(path: Path) -> tuple[dict[str, np.ndarray], str]:
             error = lambda key, what: LiberoFormatError(f"{path}: {key}: {what}")  # noqa: E731
             datasets = {k: _node(f, (k,), error, h5py.Dataset) for k in FRAME_KEYS}
             for k, ds in datasets.items():
-                checks.expansion(ds.size * ds.dtype.itemsize, ds.id.get_storage_size(), f"{path}: {k}")
+                checks.expansion(ds.size * _dtype(ds, f"{path}: {k}").itemsize, ds.id.get_storage_size(),
+                                 f"{path}: {k}")
             frames = {k: ds[()] for k, ds in datasets.items()}
             convention = _decode(f.attrs.get("macros_image_convention", ""))
     except OSError as e:
