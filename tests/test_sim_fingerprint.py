@@ -91,6 +91,8 @@ def test_precheck_refuses_drift_in_one_line_unless_allowed(monkeypatch, tmp_path
                 for s, t, _ in jobs}
 
     monkeypatch.setattr(fp, "settle_many", settle_many)
+    # an earlier test's real precheck must not answer for this one, nor this one's drift for a later test
+    monkeypatch.setattr(fp, "_PRECHECKED", {})
     with pytest.raises(fp.SimulatorDriftError) as refused:
         fp.precheck("libero_goal", [1, 4], allow_drift=False)
     message = str(refused.value)
