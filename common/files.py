@@ -43,7 +43,7 @@ def _taken(tmp: Path) -> UnsafePathError:
 def create_exclusive(path: Path) -> None:
     """Create `path` as a new empty file, failing if any entry (a link included) is there."""
     try:
-        os.close(os.open(path, _EXCLUSIVE, 0o644))
+        os.close(os.open(path, _EXCLUSIVE, 0o666))  # the umask then applies, as to any new file
     except FileExistsError:
         raise _taken(path) from None
 
@@ -58,12 +58,20 @@ def make_exclusive_dir(path: Path) -> None:
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """`write(tmp)` to a temporary name created exclusively in `path`'s folder, then rename it to `path`: a crash
-    never leaves a half-written file under the real name (the temporary file is removed on failure)."""
+    never leaves a half-written file under the real name (the temporary file is removed on failure). The file
+    keeps the mode the umask gives a new one, also where `write` replaced it (safetensors' writer leaves 0600,
+    which would hide a shared run's weights from the user's group)."""
     path = Path(path)
     tmp = temporary_name(path)
     create_exclusive(tmp)
+    mode = os.stat(tmp).st_mode & 0o777
     try:
         write(tmp)
+        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
+        try:
+            os.fchmod(fd, mode)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

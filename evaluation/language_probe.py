@@ -172,7 +172,7 @@ class GoalLog:
         e = self.episode
         line = {"task": e.task, "init_index": e.init_index, "instruction": e.language, "steps": step,
                 "goals_held": sorted(self.held), "error": outcome == "error"}
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
         try:
             os.write(fd, (json.dumps(line) + "\n").encode())  # one write: whole lines from any process
         finally:

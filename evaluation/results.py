@@ -106,7 +106,7 @@ class ResultsLog:
 
     def append(self, result: EpisodeResult) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
         try:
             os.write(fd, (json.dumps(asdict(result)) + "\n").encode())
         finally:

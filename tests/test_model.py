@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 import torch
@@ -248,6 +249,8 @@ def test_save_load_round_trip(tmp_path):
     randomized(policy.net)
     save_policy(policy, tmp_path / "ckpt", extra={"step": 12})
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["config.json", "model.safetensors"]
+    modes = {p.name: p.stat().st_mode & 0o777 for p in (tmp_path / "ckpt").iterdir()}
+    assert modes["model.safetensors"] == modes["config.json"] == 0o666 & ~_umask(), modes  # not safetensors' 0600
     loaded, meta = load_policy(tmp_path / "ckpt")
     assert (meta["format"], meta["version"], meta["step"]) == ("worlddit-policy", 1, 12)
     assert meta["stats"] == make_stats() and WorldDiTConfig.from_dict(meta["model"]) == CFG
@@ -255,6 +258,12 @@ def test_save_load_round_trip(tmp_path):
     a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(3))
     b = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(3))
     assert torch.equal(a, b)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def test_params_json_cli_paper_preset():
