@@ -128,9 +128,10 @@ def trained_instructions(meta: dict) -> dict[str, str]:
     """{LIBERO's task.language: the instruction the task's training data gave it}: LeRobot's LIBERO environment
     names a task by its `task.language`, so the plugin instructs the policy as `worlddit eval` does (which looks
     the same table up by task name)."""
+    from model.io import training_instructions
     from simulator import list_tasks
 
-    by_name = meta.get("cache", {}).get("instructions", {})
+    by_name = training_instructions(meta)
     table = {}
     if by_name:
         for suite in SUITES:

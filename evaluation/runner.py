@@ -27,7 +27,7 @@ from evaluation.recording import open_recorders
 from evaluation.results import (RESULTS, SETTINGS, SUMMARY, Episode, EpisodeResult, ResultsLog, format_table,
                                 plan_episodes, shard, summarize)
 from evaluation.workers import EnvFactory, EnvPool, SimulatorEnv
-from model.io import WEIGHTS, load_policy, read_config
+from model.io import WEIGHTS, load_policy, read_config, training_instructions
 from simulator.protocol import ENSEMBLE_K, ENV_SEEDS
 
 # Settings that change what an episode's result means, or which episodes a folder holds: a resumed run must use
@@ -271,7 +271,7 @@ def instructed_as_trained(episodes: list[Episode], meta: dict) -> list[Episode]:
 
     if episodes and suite_info(episodes[0].suite).perturbation is not None:
         return episodes
-    trained = meta.get("cache", {}).get("instructions", {})
+    trained = training_instructions(meta)
     untrained = sorted({e.task_name for e in episodes if e.task_name not in trained})
     if untrained:
         print(f"[eval] no training instruction recorded for {len(untrained)} task(s), instructed with LIBERO's "

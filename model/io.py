@@ -87,6 +87,12 @@ def read_config(directory: Path) -> dict[str, Any]:
     return meta
 
 
+def training_instructions(meta: dict[str, Any]) -> dict[str, str]:
+    """{task name: the instruction its training data gave it}, the table a checkpoint's config records (empty in
+    a checkpoint without one)."""
+    return meta.get("cache", {}).get("instructions", {})
+
+
 def _check_model(model, path: Path) -> None:
     """Every key a WorldDiTConfig field, every value of the field's type (JSON has no int/float distinction
     for whole floats, so a float field takes an integer too)."""
