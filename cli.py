@@ -431,6 +431,9 @@ def eval_(
     instruction: Optional[str] = typer.Option(None, help="Language probe: every episode gets this instruction "
                                               "(e.g. an unrelated one)."),
     zero_text: bool = typer.Option(False, "--zero-text", help="Language probe: the policy's text tokens are zeros."),
+    trained_words: bool = typer.Option(False, "--trained-words", help="Language probe: every episode gets its own "
+                                       "task's training words, on a perturbation suite too (`_lan`: its init "
+                                       "states without its paraphrases)."),
     score_tasks: Optional[str] = typer.Option(None, help="Language probe: these tasks' goals (same scene) are "
                                               "checked in every episode too, e.g. 1,4,8 (goals.jsonl)."),
 ) -> None:
@@ -444,14 +447,14 @@ def eval_(
         tasks=_ints(tasks), episodes_per_task=episodes_per_task, first_init=first_init, num_envs=num_envs,
         max_steps=max_steps, device=device, ensemble_k=ensemble_k, image_weights=image_weights,
         text_encoder=text_encoder, seed=seed, shard_index=shard and shard[0], shard_count=shard and shard[1],
-        probe=InstructionProbe.of(instruct_as, instruction, zero_text, _ints(score_tasks)))))
+        probe=InstructionProbe.of(instruct_as, instruction, zero_text, trained_words, _ints(score_tasks)))))
 
 
 @app.command("eval-merge")
 def eval_merge(
     shards: List[Path] = typer.Argument(..., help="The --out folders of the N jobs of `eval --shard I/N`."),
     out: Path = typer.Option(..., help="Output directory: the results.jsonl, eval_config.json and summary.json one "
-                             "unsharded run would have written."),
+                             "unsharded run would have written (a language probe's goals too)."),
 ) -> None:
     """Join the shards of one evaluation (refused: other checkpoints or settings, missing or overlapping episodes)."""
     from evaluation.merge import merge_shards

@@ -15,7 +15,7 @@ from pathlib import Path
 from common.errors import ConfigError
 from common.files import read_json_object
 from evaluation.lerobot_results import is_lerobot_eval, read_lerobot_eval
-from evaluation.results import RESULTS, SUMMARY, ResultsLog, format_rate
+from evaluation.results import RESULTS, SUCCESS_GOAL, SUMMARY, ResultsLog, format_rate
 from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, mcnemar_exact, wilson_interval
 
 
@@ -47,6 +47,10 @@ def compare(a: dict, b: dict, outcomes: tuple[Outcomes | None, Outcomes | None] 
     episodes both ran and those that differ."""
     if a["suite"] != b["suite"]:
         raise ConfigError(f"the results are of different suites ({a['suite']} and {b['suite']}): nothing to compare")
+    goals = [s.get(SUCCESS_GOAL) for s in (a, b)]
+    if goals[0] != goals[1]:
+        raise ConfigError(f"the results count different goals (A: {_goal_counted(goals[0])}, B: "
+                          f"{_goal_counted(goals[1])}): nothing to compare")
     rows_a, rows_b = ({row["task"]: row for row in s["tasks"] if row["episodes"]} for s in (a, b))
     shared = sorted(rows_a.keys() & rows_b.keys())
     if not shared:
@@ -59,6 +63,10 @@ def compare(a: dict, b: dict, outcomes: tuple[Outcomes | None, Outcomes | None] 
             "only_a": sorted(rows_a.keys() - rows_b.keys()), "only_b": sorted(rows_b.keys() - rows_a.keys()),
             "caveats": {side: _caveat(s) for side, s in (("A", a), ("B", b)) if _caveat(s)},
             "episodes": _episode_agreement(*outcomes) if None not in outcomes else None}
+
+
+def _goal_counted(task) -> str:
+    return "each task's own" if task is None else f"task {task}'s in every task (eval --instruct-as {task})"
 
 
 def _episode_agreement(a: Outcomes, b: Outcomes) -> dict:

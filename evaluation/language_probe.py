@@ -4,10 +4,11 @@ protocol").
 
 In a suite whose tasks share one scene (libero_goal), task A's init states can be run with task B's instruction
 and both goals checked in the same episode: a policy that follows its words reaches B, one that ignores them
-reaches A. The episode ends when the goal it was instructed towards holds (B's, or its own task's when the
-instruction is unrelated or zeroed), so results.jsonl's `success` is that goal's; every scored goal that held
-at any step is written to `goals.jsonl` (one line per episode, the last line of a rerun episode winning) and
-counted in `language_summary.json`.
+reaches A. On a perturbation suite (`_lan`: paraphrased words, and init states of its own), each task's training
+words (`--trained-words`) separate what the words cost from what the new layouts do. The episode ends when the
+goal it was instructed towards holds (B's, or its own task's when the instruction is unrelated, zeroed or its own),
+so results.jsonl's `success` is that goal's; every scored goal that held at any step is written to `goals.jsonl`
+(one line per episode, the last line of a rerun episode winning) and counted in `language_summary.json`.
 """
 
 from __future__ import annotations
@@ -23,9 +24,11 @@ import numpy as np
 import torch
 
 from common.errors import ConfigError
-from evaluation.results import Episode
+from common.files import atomic_write_json
+from evaluation.results import SUCCESS_GOAL, Episode
 from evaluation.stats import wilson_interval
 from evaluation.workers import Observation, SimulatorEnv
+from model.io import training_instructions
 
 GOALS = "goals.jsonl"
 LANGUAGE_SUMMARY = "language_summary.json"
@@ -34,28 +37,30 @@ GOALS_HELD = "goals_held"  # the observation key a goal-scoring environment adds
 
 @dataclass
 class InstructionProbe:
-    """`worlddit eval --instruct-as B | --instruction TEXT | --zero-text [--score-tasks ...]`."""
+    """`worlddit eval --instruct-as B | --instruction TEXT | --zero-text | --trained-words [--score-tasks ...]`."""
 
     instruct_as: Optional[int] = None  # every episode gets this task's instruction (as trained) and ends at its goal
     instruction: Optional[str] = None  # every episode gets this text (an unrelated instruction)
     zero_text: bool = False  # the text tokens the policy sees are zeros
+    trained_words: bool = False  # every episode gets its own task's training words, a perturbation suite's too
     score_tasks: list[int] = field(default_factory=list)  # further tasks whose goals are checked in every episode
 
     def __post_init__(self) -> None:
         self.score_tasks = sorted(set(self.score_tasks))
-        chosen = [self.instruct_as is not None, self.instruction is not None, self.zero_text]
+        chosen = [self.instruct_as is not None, self.instruction is not None, self.zero_text, self.trained_words]
         if sum(chosen) > 1:
-            raise ConfigError("--instruct-as, --instruction and --zero-text are alternatives: give one")
+            raise ConfigError("--instruct-as, --instruction, --zero-text and --trained-words are alternatives: "
+                              "give one")
         if self.instruction is not None and not self.instruction.strip():
             raise ConfigError("--instruction is empty; --zero-text gives the policy no words")
 
     @classmethod
-    def of(cls, instruct_as: Optional[int], instruction: Optional[str], zero_text: bool,
+    def of(cls, instruct_as: Optional[int], instruction: Optional[str], zero_text: bool, trained_words: bool,
            score_tasks: Optional[list[int]]) -> Optional["InstructionProbe"]:
         """The probe the options ask for, or None when they ask for none (a plain evaluation)."""
-        if instruct_as is None and instruction is None and not zero_text and not score_tasks:
+        if instruct_as is None and instruction is None and not zero_text and not trained_words and not score_tasks:
             return None
-        return cls(instruct_as, instruction, zero_text, list(score_tasks or []))
+        return cls(instruct_as, instruction, zero_text, trained_words, list(score_tasks or []))
 
     def goal_tasks(self, task: int) -> list[int]:
         """The tasks whose goals an episode of `task` is scored by: its own, the instructed one, the others asked."""
@@ -74,11 +79,23 @@ class InstructionProbe:
             raise ConfigError(f"--instruct-as/--score-tasks {bad} outside {suite}'s tasks 0..{len(tasks) - 1}")
         if self.instruction is not None:
             return [replace(e, language=self.instruction) for e in episodes]
+        if self.trained_words:
+            trained = training_instructions(meta)
+            untrained = sorted({e.task_name for e in episodes} - trained.keys())
+            if untrained:
+                raise ConfigError(f"--trained-words: the checkpoint records no training instruction for "
+                                  f"{', '.join(untrained)}")
+            return [replace(e, language=trained[e.task_name]) for e in episodes]
         if self.instruct_as is None:
             return episodes
         task = tasks[self.instruct_as]
-        words = meta.get("cache", {}).get("instructions", {}).get(task.name, task.language)
+        words = training_instructions(meta).get(task.name, task.language)
         return [replace(e, language=words) for e in episodes]
+
+    def summary_marks(self) -> dict:
+        """What summary.json must say of this probe: under --instruct-as B, `success` is B's goal in every task's
+        row, which no plain run's counts compare with."""
+        return {} if self.instruct_as is None else {SUCCESS_GOAL: self.instruct_as}
 
     def text_encoder(self, encoder):
         return ZeroText(encoder) if self.zero_text else encoder
@@ -95,7 +112,7 @@ class InstructionProbe:
         written to `language_summary.json`."""
         summary = {"probe": self.describe(),
                    "tasks": summarize_goals(plan, read_goals(Path(out) / GOALS), self.goal_tasks)}
-        (Path(out) / LANGUAGE_SUMMARY).write_text(json.dumps(summary, indent=1))
+        atomic_write_json(Path(out) / LANGUAGE_SUMMARY, summary, indent=1)
         print(format_goals(summary))
         return summary
 
@@ -104,6 +121,8 @@ class InstructionProbe:
             return f"instructed as task {self.instruct_as}"
         if self.instruction is not None:
             return f"instructed {self.instruction!r}"
+        if self.trained_words:
+            return "own tasks' training words"
         return "text tokens zeroed" if self.zero_text else "own instructions"
 
 

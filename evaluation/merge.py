@@ -1,7 +1,8 @@
 """`worlddit eval-merge SHARD_DIR... --out DIR`: the folders of the N jobs of one evaluation (`eval --shard I/N`,
 one per machine) joined into the folder one unsharded run would have written: its results.jsonl in plan order,
-eval_config.json and summary.json. Shards of different checkpoints or settings, a shard twice, a missing shard,
-or episodes that overlap or are missing are refused: the merged numbers must be those of one run."""
+eval_config.json and summary.json, and for a language probe its goals.jsonl and language_summary.json. Shards of
+different checkpoints or settings, a shard twice, a missing shard, or episodes that overlap or are missing are
+refused: the merged numbers must be those of one run."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ from pathlib import Path
 from common.errors import ConfigError
 from common.files import atomic_write_json, atomic_write_text
 from common.records import describe_differences
-from evaluation.results import RESULTS, SETTINGS, SUMMARY, EpisodeResult, ResultsLog, format_table, summarize
-from evaluation.runner import PLAN_KEYS, RESUME_KEYS, plan_of
+from evaluation.language_probe import GOALS, InstructionProbe, read_goals
+from evaluation.results import RESULTS, SETTINGS, SUMMARY, EpisodeResult, ResultsLog
+from evaluation.runner import PLAN_KEYS, RESUME_KEYS, plan_of, write_summary
 
 _SHARED_KEYS = tuple(k for k in (*RESUME_KEYS, *PLAN_KEYS) if k != "shard_index")  # what every shard agrees on
 SHOWN = 3  # missing or overlapping episodes named in a refusal
@@ -57,10 +59,12 @@ def merge_shards(shards: list[Path], out: Path) -> dict:
     atomic_write_text(out / RESULTS, "".join(json.dumps(asdict(r)) + "\n" for r in results))
     atomic_write_json(out / SETTINGS, {**first, "out": str(out), "shard_index": 0, "shard_count": 1,
                                        "merged_from": [str(s) for s in shards]})
-    summary = summarize(plan, results) | {"simulator": simulators[0]}
-    atomic_write_json(out / SUMMARY, summary)
-    print(format_table(summary))
-    return summary
+    probe = None if first.get("probe") is None else InstructionProbe(**first["probe"])
+    if probe is not None:
+        goals = _disjoint_goals(shards)
+        atomic_write_text(out / GOALS, "".join(json.dumps(goals[(e.task, e.init_index)]) + "\n" for e in plan
+                                               if (e.task, e.init_index) in goals))
+    return write_summary(out, plan, results, simulators[0], probe)
 
 
 def _disjoint_results(shards: list[Path], plan: list) -> list[EpisodeResult]:
@@ -80,6 +84,18 @@ def _disjoint_results(shards: list[Path], plan: list) -> list[EpisodeResult]:
         raise ShardMismatch(f"{len(missing)} planned episodes have no result ({', '.join(map(_name, missing[:SHOWN]))}"
                             f"{more}): finish their shard with `worlddit eval ... --shard I/N --resume`")
     return results
+
+
+def _disjoint_goals(shards: list[Path]) -> dict[tuple[int, int], dict]:
+    """The probe's goals.jsonl lines of every shard, by (task, init_index); each episode from one shard."""
+    goals, seen = {}, {}
+    for shard in shards:
+        for key, line in read_goals(shard / GOALS).items():
+            if key in seen:
+                raise ShardMismatch(f"the goals of task {key[0]} init state {key[1]} are in both {seen[key]} and "
+                                    f"{shard}")
+            seen[key], goals[key] = shard, line
+    return goals
 
 
 def _name(key: tuple[str, int, int]) -> str:

@@ -13,6 +13,7 @@ from typing import Optional
 from evaluation.stats import wilson_interval
 
 RESULTS, SUMMARY, SETTINGS = "results.jsonl", "summary.json", "eval_config.json"  # the files of an eval folder
+SUCCESS_GOAL = "success_is_goal_of"  # summary.json: the task whose goal `success` counts, when not each row's own
 
 
 @dataclass(frozen=True)
@@ -184,4 +185,6 @@ def format_table(summary: dict) -> str:
                         f"{summary['episodes']}/{summary['planned']} episodes, {summary['errors']} errors"]
     if summary["errors"]:
         lines.append(f"{summary['errors']} episodes ended in an error and count as failures; --resume runs them again")
+    if summary.get(SUCCESS_GOAL) is not None:
+        lines.append(f"success is task {summary[SUCCESS_GOAL]}'s goal in every row (eval --instruct-as)")
     return "\n".join(lines)

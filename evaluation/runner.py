@@ -222,13 +222,20 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
         torch.distributed.destroy_process_group()
     if rank != 0:
         return None
-    summary = summarize(plan, log.read()) | {"simulator": simulator}
-    if config.shard_count > 1:
-        summary["shard"] = f"{config.shard_index}/{config.shard_count}"
+    shard_mark = {"shard": f"{config.shard_index}/{config.shard_count}"} if config.shard_count > 1 else {}
+    return write_summary(out, plan, log.read(), simulator, config.probe, shard_mark)
+
+
+def write_summary(out: Path, plan: list[Episode], results: list[EpisodeResult], simulator: Optional[dict],
+                  probe: Optional[InstructionProbe], marks: Optional[dict] = None) -> dict:
+    """summary.json of a finished run (or of merged shards), printed as a table; with a probe, its
+    language_summary.json too (from out/goals.jsonl), under the returned summary's "probe"."""
+    summary = summarize(plan, results) | {"simulator": simulator}
+    summary |= (probe.summary_marks() if probe is not None else {}) | (marks or {})
     atomic_write_json(out / SUMMARY, summary)
     print(format_table(summary))
-    if config.probe is not None:
-        summary["probe"] = config.probe.summarize(out, plan)
+    if probe is not None:
+        summary["probe"] = probe.summarize(out, plan)
     return summary
 
 

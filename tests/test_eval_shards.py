@@ -5,12 +5,14 @@ real shards, against an unsharded run, is in test_eval_sim.py)."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import pytest
 import typer
 
 from cli import _shard
 from common.errors import ConfigError
+from evaluation.language_probe import GOALS, LANGUAGE_SUMMARY, GoalLog, InstructionProbe, read_goals, summarize_goals
 from evaluation.merge import ShardMismatch, merge_shards
 from evaluation.results import EpisodeResult, ResultsLog, plan_episodes, shard, summarize
 from evaluation.runner import plan_of
@@ -110,3 +112,41 @@ def test_merge_refuses_shards_run_on_other_simulators_and_a_used_out(tmp_path):
         merge_shards([tmp_path / "s0", tmp_path / "nowhere"], tmp_path / "merged")
     with pytest.raises(ConfigError, match="already holds results"):
         merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "s0")
+
+
+def _write_goals(folder, index, settings, extra=()):
+    """The shard's goals.jsonl as the probe's GoalLog writes it: goal 0 held when the init state is even, else 2."""
+    for e in [*shard(plan_of(settings), index, settings["shard_count"]), *extra]:
+        log = GoalLog(folder / GOALS, e)
+        log.record(3, {"goals_held": [0] if e.init_index % 2 == 0 else [2]}, None, None)
+        log.finish(7, None, "done")
+
+
+def test_merged_probe_shards_keep_every_episodes_goals(tmp_path):
+    probe = InstructionProbe(zero_text=True, score_tasks=[0, 2])
+    settings = {**SETTINGS, "probe": asdict(probe)}
+    for i in (0, 1):
+        _write_shard(tmp_path / f"s{i}", i, settings=settings)
+        _write_goals(tmp_path / f"s{i}", i, {**settings, "shard_index": i})
+    summary = merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+    plan = plan_of(settings)
+    goals = read_goals(tmp_path / "merged" / GOALS)
+    assert list(goals) == [(e.task, e.init_index) for e in plan]  # in plan order, one line each
+    written = json.loads((tmp_path / "merged" / LANGUAGE_SUMMARY).read_text())
+    expected = {"probe": "text tokens zeroed", "tasks": summarize_goals(plan, goals, probe.goal_tasks)}
+    assert written == json.loads(json.dumps(summary["probe"])) == json.loads(json.dumps(expected))
+    assert [{t: r["successes"] for t, r in row["rates"].items()} for row in written["tasks"]] == [
+        {"0": 2, "2": 3}, {"0": 2, "2": 3}]  # init states 3..7 of tasks 0 and 2: two even, three odd
+
+    _write_goals(tmp_path / "s1", 1, {**settings, "shard_index": 1}, extra=plan[:1])  # shard 0's episode too
+    with pytest.raises(ShardMismatch, match=r"goals of task 0 init state 3 are in both .*s0 and .*s1"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "again")
+    assert "success_is_goal_of" not in summary  # the probe scored each task's own goal
+
+
+def test_merged_swap_shards_say_whose_goal_success_counts(tmp_path):
+    settings = {**SETTINGS, "probe": asdict(InstructionProbe(instruct_as=1))}
+    for i in (0, 1):
+        _write_shard(tmp_path / f"s{i}", i, settings=settings)
+    merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+    assert json.loads((tmp_path / "merged" / "summary.json").read_text())["success_is_goal_of"] == 1

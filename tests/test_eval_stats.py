@@ -135,6 +135,11 @@ def test_compare_refuses_other_suites_and_names_tasks_only_one_holds():
     assert "A: " not in text.split("only A")[1]  # A is complete and error-free: no caveat
     with pytest.raises(ConfigError, match="different suites"):
         compare(a, {**a, "suite": "libero_goal"})
+    swap = {**a, "success_is_goal_of": 1}  # `eval --instruct-as 1`: every row counts task 1's goal
+    with pytest.raises(ConfigError, match=r"different goals \(A: each task's own, B: task 1's in every task "
+                                          r"\(eval --instruct-as 1\)\)"):
+        compare(a, swap)
+    assert compare(swap, swap)["overall"]["p"] == pytest.approx(1.0)
 
 
 def test_compare_cli_reads_eval_folders_and_summary_files(tmp_path):

@@ -90,13 +90,15 @@ def test_the_swapped_instruction_reaches_the_policy_and_every_goal_is_scored(che
         (CABINET, ["1", "4", "8"], 1), (PLATE, ["1", "4", "8"], 1)]
     assert all(r["successes"] == 0 and r["wilson95"] is not None for row in summary["tasks"]
                for r in row["rates"].values())
-    assert "language probe" in output
+    assert "language probe" in output and f"success is task {STOVE}'s goal in every row" in output
+    assert json.loads((tmp_path / "swap" / "summary.json").read_text())["success_is_goal_of"] == STOVE
     settings = json.loads((tmp_path / "swap" / "eval_config.json").read_text())
     assert settings["probe"]["instruct_as"] == STOVE
 
 
 def test_zeroed_and_unrelated_instructions_reach_the_policy(checkpoint, tmp_path, instructions_seen):  # noqa: F811
     run_probe(checkpoint, tmp_path / "zero", "--zero-text")
+    assert "success_is_goal_of" not in json.loads((tmp_path / "zero" / "summary.json").read_text())  # its own goal
     assert len(instructions_seen) == 2 and all(not embeds.any() for _, embeds in instructions_seen)
     instructions_seen.clear()
     run_probe(checkpoint, tmp_path / "other", "--instruction", "stack the blocks")
@@ -109,15 +111,39 @@ def test_probe_options_are_checked():
         InstructionProbe(instruct_as=1, zero_text=True)
     with pytest.raises(ConfigError, match="empty"):
         InstructionProbe(instruction=" ")
-    assert InstructionProbe.of(None, None, False, None) is None
+    with pytest.raises(ConfigError, match="alternatives"):
+        InstructionProbe(zero_text=True, trained_words=True)
+    assert InstructionProbe.of(None, None, False, False, None) is None
     with pytest.raises(ConfigError, match="outside"):
         InstructionProbe(instruct_as=10).instruct([_episode()], {})
 
 
-def _episode():
+def _episode(suite=SUITE):
     from evaluation.results import plan_episodes
 
-    return plan_episodes(SUITE, [task_info(SUITE, PLATE)], 0, 1)[0]
+    return plan_episodes(suite, [task_info(suite, PLATE)], 0, 1)[0]
+
+
+def test_trained_words_replace_a_paraphrase():
+    """`--trained-words` on libero_goal_lan: the plate's episode gets its training words, not the paraphrase; a
+    checkpoint without them for that task is refused rather than left with the paraphrase."""
+    episode = _episode("libero_goal_lan")
+    assert episode.language == "place the bowl on top of the plate"
+    meta = {"cache": {"instructions": {episode.task_name: "put the bowl on the plate"}}}
+    probe = InstructionProbe(trained_words=True)
+    assert [e.language for e in probe.instruct([episode], meta)] == ["put the bowl on the plate"]
+    assert probe.describe() == "own tasks' training words"
+    with pytest.raises(ConfigError, match="no training instruction for put_the_bowl_on_the_plate"):
+        probe.instruct([episode], {"cache": {"instructions": {"put_the_bowl_on_the_stove": "put the bowl"}}})
+
+
+def test_trained_words_from_a_checkpoint_without_them_are_refused_in_one_line(checkpoint, tmp_path):  # noqa: F811
+    result = CliRunner().invoke(app, ["eval", str(checkpoint), "--suite", "libero_goal_lan", "--out", str(tmp_path),
+                                      "--tasks", str(PLATE), "--episodes-per-task", "1", "--trained-words",
+                                      "--device", "cpu"])
+    last = result.output.strip().splitlines()[-1]
+    assert result.exit_code != 0 and "Traceback" not in result.output, result.output
+    assert last.startswith("worlddit: error: --trained-words: the checkpoint records no training instruction"), last
 
 
 def test_a_goal_of_another_scene_is_refused():
