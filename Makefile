@@ -222,7 +222,8 @@ demo-lerobot:
 # measures on that policy what the instruction does (docs/DEMO_RESULTS.md): every task's held-out init states with
 # each other task's instruction, with the text tokens zeroed, with an unrelated instruction and with LIBERO-PRO's
 # paraphrases (libero_goal_lan), each episode scored by all three tasks' goals (language_summary.json in each probe
-# folder). Every step resumes.
+# folder); and libero_goal_lan's own init states with the training words, which tell what the paraphrases cost
+# from what that suite's other layouts do. Every step resumes.
 # LANGUAGE_CLEAN=0 (`make demo DEMO_CLEAN=0`): the noise-injected recording only, the MAE on clean expert frames;
 # it halves the recording, the chain's longest part (the single-task demo's two variants score alike:
 # docs/DEMO_RESULTS.md); LANGUAGE_CLEAN=1 records the clean set too.
@@ -250,7 +251,7 @@ demo-language:
 	      "$$(( (($(LANGUAGE_CLEAN) ? 240 : 166) + 25 * $(language_extra)) / $(DEMO_CORES) + ($$gpu ? 12 : 62) \
 	            + 60 / $(DEMO_CORES) )) minutes" \
 	      "(about $$(( ($(LANGUAGE_CLEAN) ? 210 : 175) + 13 * $(language_extra) )) on 2 CPU cores;" \
-	      "demo-language-probe about 240 / cores more)"
+	      "demo-language-probe about $$(( 290 / $(DEMO_CORES) )) minutes more)"
 	$(MAKE) demo $(language_demo_vars) DEMO_EXTRA_TASKS=$(LANGUAGE_EXTRA_TASKS) DEMO_PLAN=0
 
 demo-language-probe:
@@ -262,12 +263,15 @@ demo-language-probe:
 	$(call language_eval,libero_goal) --tasks $(LANGUAGE_TASKS) --instruction "$(LANGUAGE_UNRELATED)" \
 	    --out $(LANGUAGE_DEMO)/probe_unrelated
 	$(call language_eval,libero_goal_lan) --tasks $(LANGUAGE_TASKS) --out $(LANGUAGE_DEMO)/probe_paraphrased
+	$(call language_eval,libero_goal_lan) --tasks $(LANGUAGE_TASKS) --trained-words \
+	    --out $(LANGUAGE_DEMO)/probe_lan_trained_words
 	@echo "language probe: $(LANGUAGE_DEMO)/probe_*/language_summary.json"
 
-# `make demo-ablation` on the language demo's data (recorded first where `make demo-language` has not): both
-# objectives for each of LANGUAGE_ABLATION_SEEDS, every run evaluated per task on the held-out and the demonstrated
-# init states, in $(LANGUAGE_DEMO)/ablation/. Four trainings and their 180 episodes: about 4.5 hours on 2 CPU cores,
-# and 1.5 more for the data.
+# `make demo-ablation` on the language demo's 40 demonstrations per task (recorded first where `make demo-language`
+# has not; without the plate's second recording, so that new runs compare with those in results/): both objectives
+# for each of LANGUAGE_ABLATION_SEEDS, every run evaluated per task on the held-out and the demonstrated init
+# states, in $(LANGUAGE_DEMO)/ablation/. Four trainings and their 180 episodes: about 3.5 hours on 2 CPU cores, and
+# 1.5 more for the data.
 demo-language-ablation:
 	$(MAKE) demo-data demo-ablation $(language_demo_vars) ABLATION_SEEDS="$(LANGUAGE_ABLATION_SEEDS)"
 
