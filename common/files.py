@@ -6,10 +6,12 @@ write. An entry already there is refused, not removed: it is not this process's 
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
 import os
+import stat
 from pathlib import Path
 from typing import Callable
 
@@ -40,12 +42,16 @@ def _taken(tmp: Path) -> UnsafePathError:
                            f"remove it: remove it yourself if it is yours, then run again")
 
 
-def create_exclusive(path: Path) -> None:
-    """Create `path` as a new empty file, failing if any entry (a link included) is there."""
+def create_exclusive(path: Path) -> int:
+    """Create `path` as a new empty file, failing if any entry (a link included) is there; -> its permission bits."""
     try:
-        os.close(os.open(path, _EXCLUSIVE, 0o666))  # the umask then applies, as to any new file
+        fd = os.open(path, _EXCLUSIVE, 0o666)  # the umask then applies, as to any new file
     except FileExistsError:
         raise _taken(path) from None
+    try:
+        return stat.S_IMODE(os.fstat(fd).st_mode)
+    finally:
+        os.close(fd)
 
 
 def make_exclusive_dir(path: Path) -> None:
@@ -63,19 +69,33 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     which would hide a shared run's weights from the user's group)."""
     path = Path(path)
     tmp = temporary_name(path)
-    create_exclusive(tmp)
-    mode = os.stat(tmp).st_mode & 0o777
+    mode = create_exclusive(tmp)
     try:
         write(tmp)
-        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
-        try:
-            os.fchmod(fd, mode)
-        finally:
-            os.close(fd)
+        _set_mode(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _set_mode(path: Path, mode: int) -> None:
+    """Give the regular file a writer left at `path` these permission bits, through its own descriptor: no link
+    followed, no FIFO waited on, no other file's mode changed through a second name (a hard link)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as e:
+        if e.errno != errno.ELOOP:
+            raise
+        raise UnsafePathError(f"{path}: a symbolic link where a file was just written; refusing to follow it") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            raise UnsafePathError(f"{path}: not the file just written (not a regular file, or a second name of "
+                                  f"another); refusing to change its mode")
+        os.fchmod(fd, mode)
+    finally:
+        os.close(fd)
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -524,3 +524,49 @@ def test_a_link_planted_at_a_checkpoints_temporary_name_is_refused_not_written_t
     with pytest.raises(UnsafePathError, match="temporary name is taken"):
         save_checkpoint(tmp_path / "run", 1, None, None, {}, {}, keep=2)
     assert list(victim.iterdir()) == []
+
+
+@pytest.fixture
+def umask_022():
+    old = os.umask(0o022)
+    yield
+    os.umask(old)
+
+
+def test_an_atomic_write_keeps_the_umask_mode_where_the_writer_replaced_its_file(tmp_path, umask_022):
+    """A writer that renames its own 0600 file onto the temporary name (safetensors' does) would leave the
+    weights unreadable to the user's group; the written file takes the mode any new file gets."""
+    from common.files import atomic_write
+
+    def private_writer(tmp):
+        own = tmp.with_name("own")
+        own.write_bytes(b"weights")
+        own.chmod(0o600)
+        os.replace(own, tmp)
+
+    atomic_write(tmp_path / "w.safetensors", private_writer)
+    assert (tmp_path / "w.safetensors").stat().st_mode & 0o777 == 0o644
+    os.umask(0o077)
+    atomic_write(tmp_path / "private", lambda tmp: tmp.write_bytes(b"x"))
+    assert (tmp_path / "private").stat().st_mode & 0o777 == 0o600
+
+
+@pytest.mark.parametrize("left", ["hard link", "symbolic link", "fifo"])
+def test_an_atomic_write_changes_no_other_files_mode_and_waits_on_no_fifo(tmp_path, left, umask_022):
+    """Whatever a writer (or someone beside it) left at the temporary name instead of a file of its own is
+    refused in one error, without following it, changing another file's mode or blocking on a FIFO."""
+    from common.files import UnsafePathError, atomic_write
+
+    victim = tmp_path / "victim"
+    victim.write_bytes(b"keep")
+    victim.chmod(0o600)
+
+    def leave(tmp):
+        tmp.unlink()
+        {"hard link": lambda: os.link(victim, tmp), "symbolic link": lambda: tmp.symlink_to(victim),
+         "fifo": lambda: os.mkfifo(tmp)}[left]()
+
+    with pytest.raises(UnsafePathError, match="just written"):
+        atomic_write(tmp_path / "out", leave)
+    assert victim.stat().st_mode & 0o777 == 0o600 and victim.read_bytes() == b"keep"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["victim"]  # no output, no temporary name left
