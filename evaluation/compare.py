@@ -15,7 +15,7 @@ from pathlib import Path
 from common.errors import ConfigError
 from common.files import read_json_object
 from evaluation.lerobot_results import is_lerobot_eval, read_lerobot_eval
-from evaluation.results import RESULTS, SUCCESS_GOAL, SUMMARY, ResultsLog, format_rate
+from evaluation.results import RESULTS, SETTINGS, SUCCESS_GOAL, SUMMARY, ResultsLog, format_rate, success_goal_marks
 from evaluation.stats import ALPHA, difference_interval, fisher_exact, holm, mcnemar_exact, wilson_interval
 
 
@@ -35,6 +35,10 @@ def load_result(path: Path) -> tuple[dict, Outcomes | None]:
     summary = read_json_object(file)
     if "tasks" not in summary or "suite" not in summary:
         raise ConfigError(f"{file}: not an eval summary (no 'suite' and 'tasks')")
+    settings = file.parent / SETTINGS
+    if SUCCESS_GOAL not in summary and settings.is_file():  # a summary that does not say: its run's probe does
+        probe = read_json_object(settings).get("probe")
+        summary |= success_goal_marks(probe.get("instruct_as") if isinstance(probe, dict) else None)
     log = file.parent / RESULTS
     if not log.is_file():
         return summary, None

@@ -25,7 +25,7 @@ import torch
 
 from common.errors import ConfigError
 from common.files import atomic_write_json
-from evaluation.results import SUCCESS_GOAL, Episode
+from evaluation.results import Episode, success_goal_marks
 from evaluation.stats import wilson_interval
 from evaluation.workers import Observation, SimulatorEnv
 from model.io import training_instructions
@@ -93,9 +93,8 @@ class InstructionProbe:
         return [replace(e, language=words) for e in episodes]
 
     def summary_marks(self) -> dict:
-        """What summary.json must say of this probe: under --instruct-as B, `success` is B's goal in every task's
-        row, which no plain run's counts compare with."""
-        return {} if self.instruct_as is None else {SUCCESS_GOAL: self.instruct_as}
+        """What summary.json must say of this probe (evaluation.results.success_goal_marks)."""
+        return success_goal_marks(self.instruct_as)
 
     def text_encoder(self, encoder):
         return ZeroText(encoder) if self.zero_text else encoder

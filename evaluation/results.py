@@ -16,6 +16,12 @@ RESULTS, SUMMARY, SETTINGS = "results.jsonl", "summary.json", "eval_config.json"
 SUCCESS_GOAL = "success_is_goal_of"  # summary.json: the task whose goal `success` counts, when not each row's own
 
 
+def success_goal_marks(instruct_as: Optional[int]) -> dict:
+    """What summary.json says of whose goal `success` counts: under `eval --instruct-as B`, B's in every task's
+    row, which no plain run's counts compare with; nothing where each row counts its own task's goal."""
+    return {} if instruct_as is None else {SUCCESS_GOAL: instruct_as}
+
+
 @dataclass(frozen=True)
 class Episode:
     suite: str

@@ -23,7 +23,7 @@ from typing import Optional
 from common.errors import ConfigError
 from common.files import read_json_object
 from evaluation.compare import load_result
-from evaluation.results import SETTINGS, format_rate
+from evaluation.results import SETTINGS, SUCCESS_GOAL, format_rate
 from evaluation.stats import difference_interval, fisher_exact, permutation_test, wilson_interval
 from training.metrics_log import METRICS
 from training.trainer import TRAIN_CONFIG
@@ -41,6 +41,7 @@ class SeedRun:
     successes: int
     episodes: int
     val_action_loss: Optional[float]  # the run's last validation action loss, None when not found
+    test: tuple[str, Optional[int]]  # (suite, the task whose goal success counts; None: each its own)
 
     @property
     def rate(self) -> float:
@@ -59,16 +60,18 @@ def load_arm(pattern: str, task: Optional[int] = None) -> list[SeedRun]:
         summary, outcomes = load_result(folder)
         if outcomes is None or not summary["complete"] or summary["errors"]:
             raise ConfigError(f"{folder}: not a finished evaluation without errors (run `worlddit eval ... --resume`)")
-        episodes[folder] = (summary["suite"], frozenset(outcomes))
+        test = (summary["suite"], summary.get(SUCCESS_GOAL))
+        episodes[folder] = (test, frozenset(outcomes))
         counted = [success for (t, _), success in outcomes.items() if task is None or t == task]
         if not counted:
             raise ConfigError(f"{folder}: no episode of task {task} (it holds tasks "
                               f"{', '.join(map(str, sorted({t for t, _ in outcomes})))})")
         run = _run_dir(folder)
-        runs.append(SeedRun(folder, _training_seed(run), sum(counted), len(counted), _last_val_action_loss(run)))
+        runs.append(SeedRun(folder, _training_seed(run), sum(counted), len(counted), _last_val_action_loss(run),
+                            test))
     if len(set(episodes.values())) > 1:
-        raise ConfigError(f"{pattern}: the folders hold different suites or episodes ({', '.join(map(str, folders))}); "
-                         "an arm's seeds are evaluated on the same episodes")
+        raise ConfigError(f"{pattern}: the folders hold different suites, goals or episodes "
+                          f"({', '.join(map(str, folders))}); an arm's seeds are evaluated on the same episodes")
     return runs
 
 
@@ -97,7 +100,12 @@ def _last_val_action_loss(run: Optional[Path]) -> Optional[float]:
 def compare_arms(a: list[SeedRun], b: list[SeedRun]) -> dict:
     """Both arms pooled and their seed ranges; B - A with Newcombe's 95% interval and Fisher's p on the pools;
     the permutation test of the seeds' rates (`seed_p`, and `seed_p_floor`, the least its seed counts allow);
-    `beyond_noise` when the interval excludes 0 and the seed ranges, of MIN_SEEDS runs or more each, are apart."""
+    `beyond_noise` when the interval excludes 0 and the seed ranges, of MIN_SEEDS runs or more each, are apart.
+    Arms of different suites, or counting different goals (`eval --instruct-as`), are refused."""
+    tests = {r.test for r in (*a, *b)}
+    if len(tests) > 1:
+        raise ConfigError(f"the arms are evaluated on different suites or count different goals "
+                          f"({', '.join(sorted(map(_test_name, tests)))}): nothing to compare")
     pooled = [(sum(r.successes for r in arm), sum(r.episodes for r in arm)) for arm in (a, b)]
     ranges = [(min(r.rate for r in arm), max(r.rate for r in arm)) for arm in (a, b)]
     (sa, na), (sb, nb) = pooled
@@ -109,6 +117,11 @@ def compare_arms(a: list[SeedRun], b: list[SeedRun]) -> dict:
             "p": fisher_exact(sa, na, sb, nb), "seed_ranges_apart": apart,
             "seed_p": seed_p, "seed_p_floor": seed_p_floor, "enough_seeds": enough,
             "beyond_noise": enough and apart and (low > 0 or high < 0)}
+
+
+def _test_name(test: tuple) -> str:
+    suite, goal = test
+    return suite if goal is None else f"{suite} counting task {goal}'s goal"
 
 
 def format_arms(a: list[SeedRun], b: list[SeedRun], result: dict, name_a: str, name_b: str) -> str:

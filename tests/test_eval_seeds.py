@@ -119,10 +119,28 @@ def test_one_seed_per_arm_claims_nothing(tmp_path):
 def test_an_arm_of_unlike_or_unfinished_evaluations_is_refused(tmp_path):
     seed_run(tmp_path, "mixed", 0, 5)
     seed_run(tmp_path, "mixed", 1, 5, first_init=0)  # other init states: not the same test
-    with pytest.raises(ConfigError, match="different suites or episodes"):
+    with pytest.raises(ConfigError, match="different suites, goals or episodes"):
         load_arm(str(tmp_path / "mixed-seed*" / "eval_heldout"))
     seed_run(tmp_path, "cut", 0, 5, finished=6)
     with pytest.raises(ConfigError, match="not a finished evaluation"):
         load_arm(str(tmp_path / "cut-seed0" / "eval_heldout"))
     with pytest.raises(ConfigError, match="matches no eval folder"):
         load_arm(str(tmp_path / "none-seed*"))
+
+
+def test_arms_counting_other_goals_are_refused(tmp_path):
+    """An `eval --instruct-as` run counts another task's goal in every row: not the same test as a plain one's,
+    neither within an arm nor across the two."""
+    for seed in (0, 1):
+        seed_run(tmp_path, "world", seed, 5)
+        folder = seed_run(tmp_path, "swap", seed, 5)
+        summary = json.loads((folder / SUMMARY).read_text())
+        (folder / SUMMARY).write_text(json.dumps({**summary, "success_is_goal_of": 1}))
+    world, swap = (load_arm(str(tmp_path / f"{a}-seed*" / "eval_heldout")) for a in ("world", "swap"))
+    assert compare_arms(swap, swap)["pooled"] == [(10, 20), (10, 20)]
+    with pytest.raises(ConfigError, match="different suites or count different goals .libero_spatial, "
+                                          "libero_spatial counting task 1's goal."):
+        compare_arms(world, swap)
+    (tmp_path / "world-seed1").rename(tmp_path / "swap-seed2")
+    with pytest.raises(ConfigError, match="different suites, goals or episodes"):
+        load_arm(str(tmp_path / "swap-seed*" / "eval_heldout"))

@@ -153,6 +153,12 @@ def test_compare_cli_reads_eval_folders_and_summary_files(tmp_path):
         load_result(tmp_path / "missing")
     result = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "nowhere")])
     assert result.exit_code == 1 and "worlddit: error:" in result.output and "no summary.json" in result.output
+    # a swap run whose summary does not say whose goal it counts: its eval_config.json's probe says it
+    (tmp_path / "b" / "eval_config.json").write_text(json.dumps({"probe": {"instruct_as": 1, "zero_text": False}}))
+    assert load_result(tmp_path / "b")[0]["success_is_goal_of"] == 1
+    assert "success_is_goal_of" not in load_result(tmp_path / "a")[0]
+    result = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "b")])
+    assert result.exit_code == 1 and "results count different goals" in result.output, result.output
 
 
 def _lerobot_eval_info(successes_per_task: dict[int, list[bool]], suite: str = "libero_spatial") -> dict:
