@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from common.errors import ConfigError
 
@@ -41,13 +41,15 @@ def describe_differences(recorded: dict, requested: dict) -> str:
     return "; ".join(diff[:SHOWN]) + more
 
 
-def refuse_other_settings(recorded: Path, settings: dict, keys: tuple[str, ...]) -> dict:
+def refuse_other_settings(recorded: Path, settings: dict, keys: tuple[str, ...],
+                          current_form: Callable[[dict], dict] = lambda old: old) -> dict:
     """A run resumed in the folder of `recorded` (the JSON settings it was started with) must agree with it on
-    `keys`, or its results would mix with the earlier ones: a ConfigError naming each difference. Returns the
-    recorded settings ({} where there are none)."""
+    `keys`, or its results would mix with the earlier ones: a ConfigError naming each difference. `current_form`
+    brings the recorded settings to the form this version writes (a field added since takes its default).
+    Returns the recorded settings in that form ({} where there are none)."""
     if not recorded.exists():
         return {}
-    old = json.loads(recorded.read_text())
+    old = current_form(json.loads(recorded.read_text()))
     changed = describe_differences({k: old.get(k) for k in keys}, {k: settings[k] for k in keys})
     if changed:
         raise ConfigError(f"--resume: {recorded.parent} was run with other settings ({changed}); its results "

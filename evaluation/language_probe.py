@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import partial
 from pathlib import Path
 from typing import Optional
@@ -61,6 +61,20 @@ class InstructionProbe:
         if instruct_as is None and instruction is None and not zero_text and not trained_words and not score_tasks:
             return None
         return cls(instruct_as, instruction, zero_text, trained_words, list(score_tasks or []))
+
+    @classmethod
+    def from_record(cls, record: Optional[dict]) -> Optional["InstructionProbe"]:
+        """The probe an eval_config.json records (None: a plain evaluation); a field it lacks takes its default,
+        one this version does not know is refused."""
+        if record is None:
+            return None
+        if not isinstance(record, dict):
+            raise ConfigError(f"eval_config.json: its probe is {record!r}, not a probe's settings")
+        unknown = sorted(record.keys() - {f.name for f in fields(cls)})
+        if unknown:
+            raise ConfigError(f"eval_config.json: probe settings {unknown} are unknown to this worlddit (written by "
+                              f"another version?)")
+        return cls(**record)
 
     def goal_tasks(self, task: int) -> list[int]:
         """The tasks whose goals an episode of `task` is scored by: its own, the instructed one, the others asked."""

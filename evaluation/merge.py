@@ -15,7 +15,7 @@ from common.files import atomic_write_json, atomic_write_text
 from common.records import describe_differences
 from evaluation.language_probe import GOALS, InstructionProbe, read_goals
 from evaluation.results import RESULTS, SETTINGS, SUMMARY, EpisodeResult, ResultsLog
-from evaluation.runner import PLAN_KEYS, RESUME_KEYS, plan_of, write_summary
+from evaluation.runner import PLAN_KEYS, RESUME_KEYS, current_settings, plan_of, write_summary
 
 _SHARED_KEYS = tuple(k for k in (*RESUME_KEYS, *PLAN_KEYS) if k != "shard_index")  # what every shard agrees on
 SHOWN = 3  # missing or overlapping episodes named in a refusal
@@ -28,7 +28,7 @@ class ShardMismatch(ConfigError):
 def merge_shards(shards: list[Path], out: Path) -> dict:
     """Join the shard folders into `out`; returns the summary (also written to out/summary.json)."""
     shards, out = [Path(s) for s in shards], Path(out)
-    settings = [_read_json(s / SETTINGS, s) for s in shards]
+    settings = [current_settings(_read_json(s / SETTINGS, s)) for s in shards]
     first = settings[0]
     for shard, s in zip(shards[1:], settings[1:]):
         changed = describe_differences({k: first.get(k) for k in _SHARED_KEYS}, {k: s.get(k) for k in _SHARED_KEYS})
@@ -53,17 +53,17 @@ def merge_shards(shards: list[Path], out: Path) -> dict:
             raise ShardMismatch(f"{shards[0]} and {shard} ran on different simulators ({simulators[0].get('versions')} "
                                 f"and {record.get('versions')}): their results would mix")
 
+    probe = InstructionProbe.from_record(first.get("probe"))
+    goals = _disjoint_goals(shards, plan) if probe is not None else None
+
     order = {e.key: n for n, e in enumerate(plan)}
     results.sort(key=lambda r: order[r.key])
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / RESULTS, "".join(json.dumps(asdict(r)) + "\n" for r in results))
     atomic_write_json(out / SETTINGS, {**first, "out": str(out), "shard_index": 0, "shard_count": 1,
                                        "merged_from": [str(s) for s in shards]})
-    probe = None if first.get("probe") is None else InstructionProbe(**first["probe"])
-    if probe is not None:
-        goals = _disjoint_goals(shards)
-        atomic_write_text(out / GOALS, "".join(json.dumps(goals[(e.task, e.init_index)]) + "\n" for e in plan
-                                               if (e.task, e.init_index) in goals))
+    if goals is not None:
+        atomic_write_text(out / GOALS, "".join(json.dumps(goals[e.task, e.init_index]) + "\n" for e in plan))
     return write_summary(out, plan, results, simulators[0], probe)
 
 
@@ -78,24 +78,37 @@ def _disjoint_results(shards: list[Path], plan: list) -> list[EpisodeResult]:
                 raise ShardMismatch(f"episode {_name(r.key)} is in both {seen[r.key]} and {shard}")
             seen[r.key] = shard
             results.append(r)
-    missing = [e.key for e in plan if e.key not in seen]
+    missing = [_name(e.key) for e in plan if e.key not in seen]
     if missing:
-        more = f" and {len(missing) - SHOWN} more" if len(missing) > SHOWN else ""
-        raise ShardMismatch(f"{len(missing)} planned episodes have no result ({', '.join(map(_name, missing[:SHOWN]))}"
-                            f"{more}): finish their shard with `worlddit eval ... --shard I/N --resume`")
+        raise ShardMismatch(f"{len(missing)} planned episodes have no result ({_listed(missing)}): finish their shard "
+                            f"with `worlddit eval ... --shard I/N --resume`")
     return results
 
 
-def _disjoint_goals(shards: list[Path]) -> dict[tuple[int, int], dict]:
-    """The probe's goals.jsonl lines of every shard, by (task, init_index); each episode from one shard."""
-    goals, seen = {}, {}
+def _disjoint_goals(shards: list[Path], plan: list) -> dict[tuple[int, int], dict]:
+    """The probe's goals.jsonl lines by (task, init_index): every planned episode's, each from one shard (a
+    finished shard logs an episode's goals before its result)."""
+    planned, goals, seen = {(e.task, e.init_index) for e in plan}, {}, {}
     for shard in shards:
         for key, line in read_goals(shard / GOALS).items():
+            if key not in planned:
+                raise ShardMismatch(f"{shard / GOALS} holds an episode outside the evaluation's plan: task {key[0]} "
+                                    f"init state {key[1]}")
             if key in seen:
                 raise ShardMismatch(f"the goals of task {key[0]} init state {key[1]} are in both {seen[key]} and "
                                     f"{shard}")
             seen[key], goals[key] = shard, line
+    missing = [f"task {e.task} init state {e.init_index}" for e in plan if (e.task, e.init_index) not in goals]
+    if missing:
+        raise ShardMismatch(f"{len(missing)} planned episodes have a result but no goals line ({_listed(missing)}): "
+                            f"a language probe's shards are merged with their {GOALS}")
     return goals
+
+
+def _listed(names: list[str]) -> str:
+    """The first SHOWN names, and how many more."""
+    more = f" and {len(names) - SHOWN} more" if len(names) > SHOWN else ""
+    return ", ".join(names[:SHOWN]) + more
 
 
 def _name(key: tuple[str, int, int]) -> str:

@@ -189,7 +189,9 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     plan = shard(plan_of(settings), config.shard_index, config.shard_count)
     log = ResultsLog(out / RESULTS)
     _check_out_dir(out, log, settings, config.resume)
-    read_config(Path(config.checkpoint))  # a broken checkpoint is refused before the simulator is checked
+    meta = read_config(Path(config.checkpoint))  # a broken checkpoint is refused before the simulator is checked,
+    if config.probe is not None:
+        config.probe.instruct(plan, meta)  # and so is a probe it cannot run (tasks outside the suite, no words)
     simulator = _check_simulator(config, plan, rank, world_size)
     _barrier(world_size)  # every rank has checked the directory before any rank writes to it
     if rank == 0:
@@ -330,11 +332,18 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> 
             raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
                               f"or choose another --out")
         return
-    threads = refuse_other_settings(previous, settings, RESUME_KEYS).get("torch_threads")
+    threads = refuse_other_settings(previous, settings, RESUME_KEYS, current_settings).get("torch_threads")
     if threads not in (None, settings["torch_threads"]):
         print(f"[eval] warning: {out} was run with {threads} torch threads, this run has {settings['torch_threads']}: "
               f"on the CPU the policy's last bits follow the thread count, so its episodes are comparable with "
               f"other runs' by rate, not one by one (OMP_NUM_THREADS={threads} resumes as it was)", flush=True)
+
+
+def current_settings(recorded: dict) -> dict:
+    """An eval_config.json's settings in the form this version writes: a probe recorded before one of its fields
+    existed gets that field's default, so that resuming or merging its folder compares like with like."""
+    probe = InstructionProbe.from_record(recorded.get("probe"))
+    return {**recorded, "probe": None if probe is None else asdict(probe)}
 
 
 def _barrier(world_size: int) -> None:

@@ -138,15 +138,47 @@ def test_merged_probe_shards_keep_every_episodes_goals(tmp_path):
     assert [{t: r["successes"] for t, r in row["rates"].items()} for row in written["tasks"]] == [
         {"0": 2, "2": 3}, {"0": 2, "2": 3}]  # init states 3..7 of tasks 0 and 2: two even, three odd
 
+    assert "success_is_goal_of" not in summary  # the probe scored each task's own goal
+
     _write_goals(tmp_path / "s1", 1, {**settings, "shard_index": 1}, extra=plan[:1])  # shard 0's episode too
     with pytest.raises(ShardMismatch, match=r"goals of task 0 init state 3 are in both .*s0 and .*s1"):
         merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "again")
-    assert "success_is_goal_of" not in summary  # the probe scored each task's own goal
+    assert not (tmp_path / "again").exists()  # refused before anything is written: the same --out can be retried
+
+
+def test_probe_shards_without_their_goals_are_refused(tmp_path):
+    """A shard copied without its goals.jsonl would drop its episodes from the language summary unnoticed."""
+    settings = {**SETTINGS, "probe": asdict(InstructionProbe(zero_text=True))}
+    for i in (0, 1):
+        _write_shard(tmp_path / f"s{i}", i, settings=settings)
+    _write_goals(tmp_path / "s0", 0, {**settings, "shard_index": 0})
+    with pytest.raises(ShardMismatch, match=r"5 planned episodes have a result but no goals line \(task 0 init "
+                                            r"state 4, task 0 init state 6, task 2 init state 3 and 2 more\)"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+    assert not (tmp_path / "merged").exists()
 
 
 def test_merged_swap_shards_say_whose_goal_success_counts(tmp_path):
-    settings = {**SETTINGS, "probe": asdict(InstructionProbe(instruct_as=1))}
+    settings = {**SETTINGS, "probe": asdict(InstructionProbe(instruct_as=1, score_tasks=[0, 2]))}
     for i in (0, 1):
         _write_shard(tmp_path / f"s{i}", i, settings=settings)
+        _write_goals(tmp_path / f"s{i}", i, {**settings, "shard_index": i})
     merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
     assert json.loads((tmp_path / "merged" / "summary.json").read_text())["success_is_goal_of"] == 1
+
+
+def test_probe_settings_recorded_without_a_later_field_merge_with_new_ones(tmp_path):
+    """A shard whose eval_config.json predates a probe field (here trained_words) is the same evaluation as one
+    that records the field at its default; a field this version does not know is refused in one line."""
+    probe = asdict(InstructionProbe(zero_text=True, score_tasks=[0, 2]))
+    older = {k: v for k, v in probe.items() if k != "trained_words"}
+    for i, recorded in enumerate((older, probe)):
+        _write_shard(tmp_path / f"s{i}", i, settings={**SETTINGS, "probe": recorded})
+        _write_goals(tmp_path / f"s{i}", i, {**SETTINGS, "probe": recorded, "shard_index": i})
+    merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged")
+    settings = json.loads((tmp_path / "merged" / "eval_config.json").read_text())
+    assert settings["probe"] == probe
+    (tmp_path / "s0" / "eval_config.json").write_text(json.dumps({**SETTINGS, "shard_index": 0,
+                                                                  "probe": {**probe, "louder": True}}))
+    with pytest.raises(ConfigError, match=r"probe settings \['louder'\] are unknown"):
+        merge_shards([tmp_path / "s0", tmp_path / "s1"], tmp_path / "again")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import asdict
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,6 +16,7 @@ import torch
 from common.errors import ConfigError
 from evaluation.agent import Agent
 from evaluation.ensemble import TemporalEnsembler, binarize_gripper
+from evaluation.language_probe import InstructionProbe
 from evaluation.results import Episode, EpisodeResult, ResultsLog, format_table, plan_episodes, shard, summarize
 from evaluation.runner import _check_out_dir, run_episodes
 from evaluation.workers import EnvPool
@@ -152,6 +154,14 @@ def test_out_dir_guard(tmp_path, capsys):
     (tmp_path / "eval_config.json").write_text(json.dumps(older))
     with pytest.raises(ConfigError, match="env_seeds: recorded None, now 'init index'"):
         _check_out_dir(tmp_path, log, settings, resume=True)
+    # a probe recorded before one of its fields existed is the same probe with that field at its default
+    probe = asdict(InstructionProbe(zero_text=True, score_tasks=[1]))
+    before_field = {k: v for k, v in probe.items() if k != "trained_words"}
+    (tmp_path / "eval_config.json").write_text(json.dumps({**settings, "probe": before_field}))
+    _check_out_dir(tmp_path, log, {**settings, "probe": probe}, resume=True)
+    with pytest.raises(ConfigError, match="probe.trained_words: recorded False, now True"):
+        _check_out_dir(tmp_path, log, {**settings, "probe": {**probe, "zero_text": False, "trained_words": True}},
+                       resume=True)
 
 
 # ---- agent: encode once, rolling history, batched replanning, ensembling ----------------------------------

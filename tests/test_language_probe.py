@@ -144,6 +144,7 @@ def test_trained_words_from_a_checkpoint_without_them_are_refused_in_one_line(ch
     last = result.output.strip().splitlines()[-1]
     assert result.exit_code != 0 and "Traceback" not in result.output, result.output
     assert last.startswith("worlddit: error: --trained-words: the checkpoint records no training instruction"), last
+    assert not (tmp_path / "eval_config.json").exists()  # refused before the simulator is checked and run
 
 
 def test_a_goal_of_another_scene_is_refused():
