@@ -57,6 +57,9 @@ class EpisodeResult:
     seconds: float  # wall clock, reset included
     error: Optional[str] = None  # worker crash or simulator fault: a failure until --resume reruns it
     actions: Optional[str] = None  # sha256 (16 hex digits) of the executed actions as float32: same hash, same run
+    # torch's intra-op threads the policy ran at: on the CPU they move its last bits, and closed loop those bits can
+    # flip an outcome, so episodes compare one by one only at the same count (docs/DESIGN.md)
+    torch_threads: Optional[int] = None
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -64,9 +67,9 @@ class EpisodeResult:
 
     @classmethod
     def of(cls, episode: Episode, success: bool, steps: int, seconds: float, error: Optional[str] = None,
-           actions: Optional[str] = None):
+           actions: Optional[str] = None, torch_threads: Optional[int] = None):
         return cls(episode.suite, episode.task, episode.task_name, episode.init_index, bool(success and error is None),
-                   int(steps), round(float(seconds), 3), error, actions)
+                   int(steps), round(float(seconds), 3), error, actions, torch_threads)
 
 
 def plan_episodes(suite: str, tasks, first_init: int, count: int) -> list[Episode]:

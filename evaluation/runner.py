@@ -126,7 +126,7 @@ def run_episodes(episodes: list[Episode], agent: Agent, pool: EnvPool, max_steps
         for recorder in run.recorders:
             recorder.finish(run.steps, obs, outcome)
         report(EpisodeResult.of(run.episode, success, run.steps, time.perf_counter() - run.started, error,
-                                run.actions.hexdigest()[:16]))
+                                run.actions.hexdigest()[:16], torch.get_num_threads()))
         launch(slot)
 
     for slot in range(pool.size):
@@ -188,7 +188,9 @@ def evaluate(config: EvalConfig, env_factory: EnvFactory = SimulatorEnv) -> Opti
     settings = _settings(config)
     plan = shard(plan_of(settings), config.shard_index, config.shard_count)
     log = ResultsLog(out / RESULTS)
-    _check_out_dir(out, log, settings, config.resume)
+    recorded = _check_out_dir(out, log, settings, config.resume, torch.get_num_threads())
+    if "torch_threads" in recorded:  # a folder from before each episode recorded its own count: its episodes' count
+        settings["torch_threads"] = recorded["torch_threads"]
     meta = read_config(Path(config.checkpoint))  # a broken checkpoint is refused before the simulator is checked,
     if config.probe is not None:
         config.probe.instruct(plan, meta)  # and so is a probe it cannot run (tasks outside the suite, no words)
@@ -310,9 +312,6 @@ def _settings(config: EvalConfig) -> dict:
     settings["episodes_per_task"] = episodes
     settings["max_steps"] = config.max_steps or suite.max_steps
     settings["env_seeds"] = ENV_SEEDS  # the fixtures' layout of each episode (simulator.protocol.env_seed)
-    # On the CPU the policy's last bits follow torch's intra-op thread count, and closed loop those bits can flip
-    # an episode's outcome: recorded, so that two runs' episodes are known comparable (docs/DESIGN.md).
-    settings["torch_threads"] = torch.get_num_threads()
     return settings
 
 
@@ -325,18 +324,21 @@ def _select_tasks(tasks: list, indices: Optional[list[int]]) -> list:
     return [tasks[i] for i in indices]
 
 
-def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool) -> None:
-    previous = out / SETTINGS
+def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool, threads: int) -> dict:
+    """Refuses a folder holding results unless resumed, and a resume under other settings; warns when the folder's
+    episodes ran at other torch thread counts than `threads`. Returns the recorded settings ({} for none)."""
     if not resume:
         if log.read():
             raise ConfigError(f"{log.path} already holds results: pass --resume to continue that run, "
                               f"or choose another --out")
-        return
-    threads = refuse_other_settings(previous, settings, RESUME_KEYS, current_settings).get("torch_threads")
-    if threads not in (None, settings["torch_threads"]):
-        print(f"[eval] warning: {out} was run with {threads} torch threads, this run has {settings['torch_threads']}: "
-              f"on the CPU the policy's last bits follow the thread count, so its episodes are comparable with "
-              f"other runs' by rate, not one by one (OMP_NUM_THREADS={threads} resumes as it was)", flush=True)
+        return {}
+    recorded = refuse_other_settings(out / SETTINGS, settings, RESUME_KEYS, current_settings)
+    counts = sorted({r.torch_threads or recorded.get("torch_threads") for r in log.read()} - {None, threads})
+    if counts:
+        print(f"[eval] warning: {out} holds episodes run at {', '.join(map(str, counts))} torch threads, this run "
+              f"has {threads}: on the CPU the policy's last bits follow the thread count, so its episodes are "
+              f"comparable by rate, not one by one (OMP_NUM_THREADS={counts[0]} resumes as it was)", flush=True)
+    return recorded
 
 
 def current_settings(recorded: dict) -> dict:

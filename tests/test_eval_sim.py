@@ -75,7 +75,7 @@ def test_one_episode_end_to_end_writes_every_output(first_run):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and summary["mean_success_rate"] == 0.0 and summary["tasks"][0]["episodes"] == 1
     assert "mean success" in output
-    assert json.loads((out / "eval_config.json").read_text())["torch_threads"] == torch.get_num_threads()
+    assert line["torch_threads"] == torch.get_num_threads()
 
     stem = f"{SUITE}_task00_init00"
     video = _video_frames(out / "videos" / f"{stem}.mp4")

@@ -76,8 +76,8 @@ TASKS = [SimpleNamespace(index=0, name="put_the_bowl", language="put the bowl"),
          SimpleNamespace(index=3, name="open_drawer", language="open the drawer")]
 
 
-def _result(task, init, success, error=None):
-    return EpisodeResult("libero_spatial", task, f"t{task}", init, success, 10, 1.5, error)
+def _result(task, init, success, error=None, torch_threads=None):
+    return EpisodeResult("libero_spatial", task, f"t{task}", init, success, 10, 1.5, error, torch_threads=torch_threads)
 
 
 def test_plan_and_rank_split_cover_every_pair_once():
@@ -108,7 +108,8 @@ def test_results_log_appends_reads_back_and_survives_a_cut_line(tmp_path):
     lines = (tmp_path / "results.jsonl").read_text().splitlines()
     assert json.loads(lines[1]) == {"suite": "libero_spatial", "task": 0, "task_name": "t0", "init_index": 1,
                                     "success": False, "steps": 10, "seconds": 1.5,
-                                    "error": "worker process died (exit code 1)", "actions": None}
+                                    "error": "worker process died (exit code 1)", "actions": None,
+                                    "torch_threads": None}
     with open(tmp_path / "results.jsonl", "a") as f:
         f.write('{"suite": "libero_spatial", "task": 0, "tas')  # a crash mid-write
     log = ResultsLog(tmp_path / "results.jsonl")
@@ -137,31 +138,39 @@ def test_summary_counts_errors_as_failures_and_averages_tasks():
 def test_out_dir_guard(tmp_path, capsys):
     log = ResultsLog(tmp_path / "results.jsonl")
     settings = {"weights_sha256": "ab12", "suite": "libero_spatial", "max_steps": 220, "ensemble_k": 0.01, "seed": 0,
-                "env_seeds": "init index", "shard_index": 0, "shard_count": 1, "probe": None, "torch_threads": 1}
-    _check_out_dir(tmp_path, log, settings, resume=False)  # empty: fine
-    log.append(_result(0, 0, True))
+                "env_seeds": "init index", "shard_index": 0, "shard_count": 1, "probe": None}
+    assert _check_out_dir(tmp_path, log, settings, resume=False, threads=1) == {}  # empty: fine
+    log.append(_result(0, 0, True, torch_threads=1))
     with pytest.raises(ConfigError, match="--resume"):
-        _check_out_dir(tmp_path, log, settings, resume=False)
+        _check_out_dir(tmp_path, log, settings, resume=False, threads=1)
     (tmp_path / "eval_config.json").write_text(json.dumps(settings))
-    _check_out_dir(tmp_path, log, settings, resume=True)
+    assert _check_out_dir(tmp_path, log, settings, resume=True, threads=1) == settings
     assert "warning" not in capsys.readouterr().out
-    (tmp_path / "eval_config.json").write_text(json.dumps({**settings, "torch_threads": 2}))
-    _check_out_dir(tmp_path, log, {**settings, "torch_threads": 1}, resume=True)  # resumed, with a warning
-    assert "run with 2 torch threads, this run has 1" in capsys.readouterr().out
+    log.append(_result(0, 1, False, torch_threads=2))  # resumed once at 2 threads
+    _check_out_dir(tmp_path, log, settings, resume=True, threads=1)
+    assert "holds episodes run at 2 torch threads, this run has 1" in capsys.readouterr().out
+    _check_out_dir(tmp_path, log, settings, resume=True, threads=3)
+    assert "holds episodes run at 1, 2 torch threads, this run has 3" in capsys.readouterr().out
+    # a folder from before each episode carried its count: eval_config.json's count is its episodes'
+    old_log = ResultsLog(tmp_path / "old" / "results.jsonl")
+    old_log.append(_result(0, 0, True))
+    (tmp_path / "old" / "eval_config.json").write_text(json.dumps({**settings, "torch_threads": 2}))
+    assert _check_out_dir(tmp_path / "old", old_log, settings, resume=True, threads=1)["torch_threads"] == 2
+    assert "holds episodes run at 2 torch threads, this run has 1" in capsys.readouterr().out
     with pytest.raises(ConfigError, match="max_steps: recorded 220, now 6"):
-        _check_out_dir(tmp_path, log, {**settings, "max_steps": 6}, resume=True)
+        _check_out_dir(tmp_path, log, {**settings, "max_steps": 6}, resume=True, threads=1)
     older = {k: v for k, v in settings.items() if k != "env_seeds"}  # a folder of the rule "every reset seeded 0"
     (tmp_path / "eval_config.json").write_text(json.dumps(older))
     with pytest.raises(ConfigError, match="env_seeds: recorded None, now 'init index'"):
-        _check_out_dir(tmp_path, log, settings, resume=True)
+        _check_out_dir(tmp_path, log, settings, resume=True, threads=1)
     # a probe recorded before one of its fields existed is the same probe with that field at its default
     probe = asdict(InstructionProbe(zero_text=True, score_tasks=[1]))
     before_field = {k: v for k, v in probe.items() if k != "trained_words"}
     (tmp_path / "eval_config.json").write_text(json.dumps({**settings, "probe": before_field}))
-    _check_out_dir(tmp_path, log, {**settings, "probe": probe}, resume=True)
+    _check_out_dir(tmp_path, log, {**settings, "probe": probe}, resume=True, threads=1)
     with pytest.raises(ConfigError, match="probe.trained_words: recorded False, now True"):
         _check_out_dir(tmp_path, log, {**settings, "probe": {**probe, "zero_text": False, "trained_words": True}},
-                       resume=True)
+                       resume=True, threads=1)
 
 
 # ---- agent: encode once, rolling history, batched replanning, ensembling ----------------------------------
