@@ -7,8 +7,9 @@ refused: the merged numbers must be those of one run."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Optional
 
 from common.errors import ConfigError
 from common.files import atomic_write_json, atomic_write_text
@@ -46,7 +47,7 @@ def merge_shards(shards: list[Path], out: Path) -> dict:
         raise ConfigError(f"{out} already holds results: choose an empty --out for the merged evaluation")
 
     plan = plan_of(first)
-    results = _disjoint_results(shards, plan)
+    results = _disjoint_results(shards, plan, [s.get("torch_threads") for s in settings])
     simulators = [_read_json(s / SUMMARY, s).get("simulator") or {} for s in shards]
     for shard, record in zip(shards[1:], simulators[1:]):
         if record.get("versions") != simulators[0].get("versions"):
@@ -60,18 +61,21 @@ def merge_shards(shards: list[Path], out: Path) -> dict:
     results.sort(key=lambda r: order[r.key])
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / RESULTS, "".join(json.dumps(asdict(r)) + "\n" for r in results))
-    atomic_write_json(out / SETTINGS, {**first, "out": str(out), "shard_index": 0, "shard_count": 1,
+    merged = {k: v for k, v in first.items() if k != "torch_threads"}  # each merged line carries its own
+    atomic_write_json(out / SETTINGS, {**merged, "out": str(out), "shard_index": 0, "shard_count": 1,
                                        "merged_from": [str(s) for s in shards]})
     if goals is not None:
         atomic_write_text(out / GOALS, "".join(json.dumps(goals[e.task, e.init_index]) + "\n" for e in plan))
     return write_summary(out, plan, results, simulators[0], probe)
 
 
-def _disjoint_results(shards: list[Path], plan: list) -> list[EpisodeResult]:
-    """Every planned episode's result, each from exactly one shard."""
+def _disjoint_results(shards: list[Path], plan: list, threads: list[Optional[int]]) -> list[EpisodeResult]:
+    """Every planned episode's result, each from exactly one shard. `threads`: each shard's eval_config.json
+    thread count, which a shard from before each episode recorded its own gives to its episodes' lines."""
     planned, seen, results = {e.key for e in plan}, {}, []
-    for shard in shards:
+    for shard, count in zip(shards, threads):
         for r in ResultsLog(shard / RESULTS).read():
+            r = r if r.torch_threads is not None else replace(r, torch_threads=count)
             if r.key not in planned:
                 raise ShardMismatch(f"{shard} holds an episode outside the evaluation's plan: {_name(r.key)}")
             if r.key in seen:

@@ -333,11 +333,14 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool, thr
                               f"or choose another --out")
         return {}
     recorded = refuse_other_settings(out / SETTINGS, settings, RESUME_KEYS, current_settings)
-    counts = sorted({r.torch_threads or recorded.get("torch_threads") for r in log.read()} - {None, threads})
-    if counts:
-        print(f"[eval] warning: {out} holds episodes run at {', '.join(map(str, counts))} torch threads, this run "
-              f"has {threads}: on the CPU the policy's last bits follow the thread count, so its episodes are "
-              f"comparable by rate, not one by one (OMP_NUM_THREADS={counts[0]} resumes as it was)", flush=True)
+    # errors are rerun at this run's count, so only the finished episodes' counts stay in the folder
+    counts = {r.torch_threads or recorded.get("torch_threads") for r in log.read() if r.error is None} - {None}
+    if counts - {threads}:
+        held = ", ".join(map(str, sorted(counts)))
+        hint = f"OMP_NUM_THREADS={held} resumes as it was" if len(counts) == 1 else "it already mixes counts"
+        print(f"[eval] warning: {out} holds episodes run at {held} torch threads, this run has {threads}: on the "
+              f"CPU the policy's last bits follow the thread count, so its episodes compare with another run's by "
+              f"rate, not one by one ({hint})", flush=True)
     return recorded
 
 

@@ -42,12 +42,12 @@ def test_shard_option_reads_i_of_n():
     assert _shard("0/4") == (0, 4) and _shard("3/4") == (3, 4) and _shard(None) is None
 
 
-def _write_shard(folder, index, settings=SETTINGS, simulator=SIMULATOR, skip=(), extra=()):
+def _write_shard(folder, index, settings=SETTINGS, simulator=SIMULATOR, skip=(), extra=(), torch_threads=None):
     """A finished shard folder as `eval --shard index/N` leaves it, episode i succeeding when i is even."""
     settings = {**settings, "shard_index": index}
     plan = shard(plan_of(settings), index, settings["shard_count"])
-    results = [EpisodeResult.of(e, e.init_index % 2 == 0, 7, 1.0, actions=f"{e.task}{e.init_index}")
-               for e in plan if e.key not in skip] + list(extra)
+    results = [EpisodeResult.of(e, e.init_index % 2 == 0, 7, 1.0, actions=f"{e.task}{e.init_index}",
+                                torch_threads=torch_threads) for e in plan if e.key not in skip] + list(extra)
     folder.mkdir(parents=True)
     (folder / "eval_config.json").write_text(json.dumps(settings))
     log = ResultsLog(folder / "results.jsonl")
@@ -69,6 +69,21 @@ def test_merged_shards_are_the_run_they_split(tmp_path):
     config = json.loads((tmp_path / "merged" / "eval_config.json").read_text())
     assert (config["shard_index"], config["shard_count"]) == (0, 1)
     assert config["merged_from"] == [str(tmp_path / "s1"), str(tmp_path / "s0")]
+
+
+def test_merged_lines_carry_each_shards_thread_count(tmp_path):
+    """A shard from before each episode recorded its torch thread count gives its eval_config.json count to its
+    own lines; the merged eval_config.json holds none, whichever shard is named first."""
+    _write_shard(tmp_path / "old1", 0, {**SETTINGS, "torch_threads": 1})
+    _write_shard(tmp_path / "old2", 1, {**SETTINGS, "torch_threads": 2})
+    _write_shard(tmp_path / "new2", 1, torch_threads=2)
+    plan = plan_of({**SETTINGS, "shard_index": 0})
+    expected = {e.key: 1 + i for i in (0, 1) for e in shard(plan, i, 2)}
+    for names in (["old2", "old1"], ["new2", "old1"], ["old1", "new2"]):
+        out = tmp_path / "+".join(names)
+        merge_shards([tmp_path / n for n in names], out)
+        assert {r.key: r.torch_threads for r in ResultsLog(out / "results.jsonl").read()} == expected, names
+        assert "torch_threads" not in json.loads((out / "eval_config.json").read_text())
 
 
 def test_merge_refuses_shards_of_other_settings(tmp_path):

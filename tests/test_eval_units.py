@@ -148,9 +148,16 @@ def test_out_dir_guard(tmp_path, capsys):
     assert "warning" not in capsys.readouterr().out
     log.append(_result(0, 1, False, torch_threads=2))  # resumed once at 2 threads
     _check_out_dir(tmp_path, log, settings, resume=True, threads=1)
-    assert "holds episodes run at 2 torch threads, this run has 1" in capsys.readouterr().out
+    warned = capsys.readouterr().out
+    assert "holds episodes run at 1, 2 torch threads, this run has 1" in warned and "already mixes" in warned
     _check_out_dir(tmp_path, log, settings, resume=True, threads=3)
-    assert "holds episodes run at 1, 2 torch threads, this run has 3" in capsys.readouterr().out
+    assert "at 1, 2 torch threads, this run has 3" in capsys.readouterr().out
+    only_two = ResultsLog(tmp_path / "two" / "results.jsonl")
+    only_two.append(_result(0, 0, True, torch_threads=2))
+    only_two.append(_result(0, 1, False, error="worker process died", torch_threads=3))  # rerun at this run's count
+    _check_out_dir(tmp_path / "two", only_two, settings, resume=True, threads=1)
+    warned = capsys.readouterr().out
+    assert "at 2 torch threads, this run has 1" in warned and "OMP_NUM_THREADS=2 resumes as it was" in warned
     # a folder from before each episode carried its count: eval_config.json's count is its episodes'
     old_log = ResultsLog(tmp_path / "old" / "results.jsonl")
     old_log.append(_result(0, 0, True))
