@@ -7,7 +7,7 @@ refused: the merged numbers must be those of one run."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Optional
 
@@ -74,8 +74,7 @@ def _disjoint_results(shards: list[Path], plan: list, threads: list[Optional[int
     thread count, which a shard from before each episode recorded its own gives to its episodes' lines."""
     planned, seen, results = {e.key for e in plan}, {}, []
     for shard, count in zip(shards, threads):
-        for r in ResultsLog(shard / RESULTS).read():
-            r = r if r.torch_threads is not None else replace(r, torch_threads=count)
+        for r in ResultsLog(shard / RESULTS).read(count):
             if r.key not in planned:
                 raise ShardMismatch(f"{shard} holds an episode outside the evaluation's plan: {_name(r.key)}")
             if r.key in seen:

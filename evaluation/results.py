@@ -6,7 +6,7 @@ import hashlib
 import json
 import os
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -93,8 +93,10 @@ class ResultsLog:
             with open(self.path, "ab") as f:  # a previous run died mid-line: later lines start fresh
                 f.write(b"\n")
 
-    def read(self) -> list[EpisodeResult]:
-        """All results, the last line winning for a repeated episode; a line cut short by a crash is skipped."""
+    def read(self, folder_threads: Optional[int] = None) -> list[EpisodeResult]:
+        """All results, the last line winning for a repeated episode; a line cut short by a crash is skipped.
+        `folder_threads`: the one torch thread count a folder from before each line recorded its own gives to the
+        lines without one (its eval_config.json's)."""
         if not self.path.exists():
             return []
         results = {}
@@ -106,6 +108,8 @@ class ResultsLog:
             except (json.JSONDecodeError, TypeError) as e:
                 warnings.warn(f"{self.path}:{n}: unreadable line skipped ({e})")
                 continue
+            if result.torch_threads is None and folder_threads is not None:
+                result = replace(result, torch_threads=folder_threads)
             results[result.key] = result
         return list(results.values())
 

@@ -334,7 +334,7 @@ def _check_out_dir(out: Path, log: ResultsLog, settings: dict, resume: bool, thr
         return {}
     recorded = refuse_other_settings(out / SETTINGS, settings, RESUME_KEYS, current_settings)
     # errors are rerun at this run's count, so only the finished episodes' counts stay in the folder
-    counts = {r.torch_threads or recorded.get("torch_threads") for r in log.read() if r.error is None} - {None}
+    counts = {r.torch_threads for r in log.read(recorded.get("torch_threads")) if r.error is None} - {None}
     if counts - {threads}:
         held = ", ".join(map(str, sorted(counts)))
         hint = f"OMP_NUM_THREADS={held} resumes as it was" if len(counts) == 1 else "it already mixes counts"
